@@ -1,0 +1,1 @@
+"""Analysis of recorded sessions: pure array code over the SESSION format (no Rerun)."""

@@ -1,0 +1,62 @@
+"""What a pipeline step gets to work with."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from recorder.config import Procedure
+from recorder.session import Session
+
+
+def _no_progress(done: int, total: int) -> None:
+    return None
+
+
+@dataclass
+class StepContext:
+    """The inputs of one step run.
+
+    Attributes
+    ----------
+    session
+        The session being analysed.
+    procedure
+        Procedure and settings in force (the session's, plus any overrides).
+    analysis_dir
+        ``SESSION/analysis``.
+    progress
+        Callback ``(done, total)``; the CLI draws it as a progress bar.
+    """
+
+    session: Session
+    procedure: Procedure
+    analysis_dir: Path
+    progress: Callable[[int, int], None] = _no_progress
+    _staged: dict[str, Path] = field(default_factory=dict)
+
+    def output(self, name: str) -> Path:
+        """Where the step writes output ``name``: a temporary path, moved into place only when the
+        whole step succeeds (a failed run never destroys earlier results)."""
+        tmp = self.analysis_dir / f".{name}.incomplete"
+        self._staged[name] = tmp
+        return tmp
+
+    def commit(self) -> list[Path]:
+        """Move every staged output into place; returns the final paths."""
+        out = []
+        for name, tmp in self._staged.items():
+            if not tmp.exists():
+                raise RuntimeError(f"step declared output {name!r} but did not write it")
+            final = self.analysis_dir / name
+            tmp.replace(final)
+            out.append(final)
+        self._staged.clear()
+        return out
+
+    def discard(self) -> None:
+        """Remove staged outputs of a failed run."""
+        for tmp in self._staged.values():
+            tmp.unlink(missing_ok=True)
+        self._staged.clear()

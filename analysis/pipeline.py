@@ -1,0 +1,238 @@
+"""The ``analyze`` pipeline: an ordered list of steps, each resumable and skipped when up to date.
+
+Each step is a function from a :class:`~analysis.context.StepContext` to files in
+``SESSION/analysis/``. After a step succeeds, the runner records a manifest
+(``analysis/.steps/<step>.json``) with the size and modification time of every input and output,
+the step's settings and its version. A later run skips the step while that manifest still matches;
+``from_step`` reruns that step and all after it, ``force`` reruns everything.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from analysis import sync
+from analysis.context import StepContext
+from recorder.config import Procedure, load_procedure
+from recorder.errors import ConfigError
+from recorder.session import Session, open_session
+
+logger = logging.getLogger(__name__)
+
+MANIFEST_DIR = ".steps"
+
+
+@dataclass(frozen=True)
+class Step:
+    """One analysis step.
+
+    Attributes
+    ----------
+    name
+        Step name (``--from NAME``).
+    help
+        One line saying what it does.
+    outputs
+        File names it writes in ``SESSION/analysis``.
+    inputs
+        Function from the session to the files the step reads (changes to them rerun the step).
+    settings
+        Function from the procedure to the settings the step uses (changes rerun the step).
+    run
+        The step itself; returns summary lines for the terminal.
+    version
+        Bumped when the step's algorithm changes, so old outputs are recomputed.
+    """
+
+    name: str
+    help: str
+    outputs: tuple[str, ...]
+    inputs: Callable[[Session], list[Path]]
+    settings: Callable[[Procedure], dict[str, Any]]
+    run: Callable[[StepContext], list[str]]
+    version: int = 1
+
+
+def _sync_inputs(session: Session) -> list[Path]:
+    return [session.path / "session.json"] + [session.path / info.timestamps_file for info in session.streams.values()]
+
+
+STEPS: tuple[Step, ...] = (
+    Step(
+        name="sync",
+        help="group the frames of all streams into frame sets by nearest host timestamp",
+        outputs=(sync.OUTPUT,),
+        inputs=_sync_inputs,
+        settings=lambda proc: asdict(proc.settings.sync),
+        run=sync.run,
+    ),
+)
+
+
+def step_names(steps: Sequence[Step] = STEPS) -> list[str]:
+    """Names of the steps, in order."""
+    return [s.name for s in steps]
+
+
+def _fingerprint(paths: Sequence[Path], root: Path) -> dict[str, list[int]]:
+    out = {}
+    for p in paths:
+        st = p.stat()
+        out[str(p.relative_to(root))] = [st.st_size, st.st_mtime_ns]
+    return out
+
+
+@dataclass
+class StepOutcome:
+    """What happened to one step."""
+
+    name: str
+    status: str  # "ran" | "skipped"
+    reason: str
+    seconds: float = 0.0
+    lines: list[str] = field(default_factory=list)
+    outputs: list[Path] = field(default_factory=list)
+
+
+class Reporter(Protocol):
+    """Receives progress from the runner (the CLI draws bars; tests collect calls)."""
+
+    def step_started(self, step: Step, reason: str) -> None: ...
+    def step_progress(self, step: Step, done: int, total: int) -> None: ...
+    def step_finished(self, step: Step, outcome: StepOutcome) -> None: ...
+
+
+class _Quiet:
+    def step_started(self, step: Step, reason: str) -> None:
+        return None
+
+    def step_progress(self, step: Step, done: int, total: int) -> None:
+        return None
+
+    def step_finished(self, step: Step, outcome: StepOutcome) -> None:
+        return None
+
+
+def _manifest_path(session: Session, step: Step) -> Path:
+    return session.analysis_dir / MANIFEST_DIR / f"{step.name}.json"
+
+
+def _expected_manifest(session: Session, procedure: Procedure, step: Step) -> dict[str, Any]:
+    return {
+        "step": step.name,
+        "version": step.version,
+        "settings": step.settings(procedure),
+        "inputs": _fingerprint(step.inputs(session), session.path),
+    }
+
+
+def why_run(session: Session, procedure: Procedure, step: Step) -> str | None:
+    """Why a step must run, or ``None`` if its outputs are up to date."""
+    path = _manifest_path(session, step)
+    if not path.exists():
+        return "not run yet"
+    try:
+        recorded = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError:
+        return "manifest unreadable"
+    expected = _expected_manifest(session, procedure, step)
+    if recorded.get("version") != expected["version"]:
+        return "step version changed"
+    if recorded.get("settings") != expected["settings"]:
+        return "settings changed"
+    if recorded.get("inputs") != expected["inputs"]:
+        return "inputs changed"
+    outputs = [session.analysis_dir / name for name in step.outputs]
+    if not all(p.exists() for p in outputs):
+        return "outputs missing"
+    if recorded.get("outputs") != _fingerprint(outputs, session.path):
+        return "outputs changed"
+    return None
+
+
+def load_session_procedure(session: Session, procedure_path: str | Path | None, overrides: Sequence[str]) -> Procedure:
+    """The procedure for an analysis: an explicit file, else the session's own, plus overrides."""
+    if procedure_path is not None:
+        return load_procedure(procedure_path, overrides)
+    return session.procedure(overrides)
+
+
+def run_pipeline(
+    session_path: str | Path,
+    *,
+    steps: Sequence[Step] = STEPS,
+    from_step: str | None = None,
+    force: bool = False,
+    procedure_path: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    reporter: Reporter | None = None,
+) -> list[StepOutcome]:
+    """Run the analysis steps of one session in order.
+
+    Parameters
+    ----------
+    session_path
+        The SESSION folder.
+    steps
+        The steps, in order.
+    from_step
+        Rerun this step and every later one, even if up to date.
+    force
+        Rerun every step.
+    procedure_path, overrides
+        Procedure file replacing the session's own, and ``KEY=VALUE`` setting overrides.
+    reporter
+        Progress receiver.
+
+    Returns
+    -------
+    One outcome per step.
+    """
+    reporter = _Quiet() if reporter is None else reporter
+    names = step_names(steps)
+    if from_step is not None and from_step not in names:
+        raise ConfigError(None, f"--from {from_step!r}: no such step (steps: {', '.join(names)})")
+    session = open_session(session_path)
+    for problem in session.problems:
+        logger.warning("%s: %s", session.path, problem)
+    procedure = load_session_procedure(session, procedure_path, overrides)
+    session.analysis_dir.mkdir(exist_ok=True)
+    (session.analysis_dir / MANIFEST_DIR).mkdir(exist_ok=True)
+    outcomes = []
+    start_index = names.index(from_step) if from_step is not None else len(names)
+    for i, step in enumerate(steps):
+        if force:
+            reason: str | None = "forced"
+        elif i >= start_index:
+            reason = f"--from {from_step}"
+        else:
+            reason = why_run(session, procedure, step)
+        if reason is None:
+            outcome = StepOutcome(step.name, "skipped", "up to date")
+            reporter.step_finished(step, outcome)
+            outcomes.append(outcome)
+            continue
+        reporter.step_started(step, reason)
+        ctx = StepContext(session, procedure, session.analysis_dir, progress=lambda d, t, s=step: reporter.step_progress(s, d, t))
+        t0 = time.perf_counter()
+        try:
+            lines = step.run(ctx)
+            outputs = ctx.commit()
+        except BaseException:
+            ctx.discard()
+            raise
+        manifest = _expected_manifest(session, procedure, step)
+        manifest["outputs"] = _fingerprint([session.analysis_dir / n for n in step.outputs], session.path)
+        tmp = _manifest_path(session, step).with_suffix(".tmp")
+        tmp.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+        tmp.replace(_manifest_path(session, step))
+        outcome = StepOutcome(step.name, "ran", reason, time.perf_counter() - t0, lines, outputs)
+        reporter.step_finished(step, outcome)
+        outcomes.append(outcome)
+    return outcomes

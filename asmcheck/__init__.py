@@ -1,0 +1,1 @@
+"""asmcheck: the command-line interface over the recorder, analysis and review packages."""

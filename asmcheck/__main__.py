@@ -1,0 +1,3 @@
+from asmcheck.cli import main
+
+main()

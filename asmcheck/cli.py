@@ -1,0 +1,190 @@
+"""The ``asmcheck`` command line: one root app; a thin layer over the library packages.
+
+Heavy imports (torch, ultralytics, mediapipe, rerun) happen inside the commands that need them, so
+``asmcheck --help`` and the recorder stay light. Errors derived from
+:class:`recorder.errors.AsmcheckError` become one line on stderr and exit code 2 here, and only
+here; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from importlib import metadata
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from recorder.errors import AsmcheckError
+
+app = typer.Typer(
+    name="asmcheck",
+    help="Check manual assembly work at a station: record synchronised camera streams, analyse them "
+    "(3D hand keypoints, assembly stages, action similarity, verdict) and review the result in Rerun.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+_state = {"debug": False}
+
+# --- options defined once, reused by every command --------------------------------------------
+SessionArg = Annotated[Path, typer.Argument(help="SESSION folder (as written by `asmcheck record` or `asmcheck simulate`).", show_default=False)]
+ProcedureOpt = Annotated[
+    Path | None,
+    typer.Option("--procedure", "-p", help="Procedure TOML file (default: the session's own, or the packaged default).", show_default=False),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override one setting, KEY=VALUE in TOML syntax, e.g. settings.fusion.depth_weight=0.3 (repeatable).", show_default=False),
+]
+RigOpt = Annotated[Path | None, typer.Option("--rig", help="Rig calibration JSON (default: the packaged default rig).", show_default=False)]
+
+
+@app.callback()
+def _root(
+    debug: Annotated[bool, typer.Option("--debug", help="Show the full traceback of an error.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False,
+) -> None:
+    _state["debug"] = debug
+    logging.basicConfig(
+        level=logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def _opencv_lines() -> list[str]:
+    import cv2
+
+    candidates = ("opencv-python-headless", "opencv-python", "opencv-contrib-python", "opencv-contrib-python-headless")
+    dists = [d for d in candidates if _version(d) != "not installed"]
+    gui = next((ln.split(":", 1)[1].strip() for ln in cv2.getBuildInformation().splitlines() if ln.strip().startswith("GUI:")), "?")
+    lines = [f"  cv2             {cv2.__version__} from {', '.join(dists) or '?'} (GUI: {gui})"]
+    if dists != ["opencv-python-headless"]:
+        lines.append("  WARNING: expected only opencv-python-headless installed; rerun the setup (make setup)")
+    return lines
+
+
+@app.command()
+def info(
+    session: Annotated[Path | None, typer.Argument(help="Describe this SESSION folder instead of the installation.", show_default=False)] = None,
+    procedure: ProcedureOpt = None,
+    rig: RigOpt = None,
+    settings: Annotated[list[str] | None, typer.Option("--set", help="Override one setting, KEY=VALUE (repeatable).", show_default=False)] = None,
+) -> None:
+    """Show the installation (versions, OpenCV build, rig, procedure, settings, analysis steps), or describe a SESSION."""
+    from recorder.config import load_procedure, settings_table
+    from recorder.rig import default_rig_path, load_rig
+
+    if session is not None:
+        from recorder.session import open_session, session_summary
+
+        typer.echo("\n".join(session_summary(open_session(session))))
+        return
+    typer.echo(f"asmcheck {_version('asmcheck')}  (Python {sys.version.split()[0]}, {sys.platform})")
+    typer.echo("packages:")
+    for dist in ("numpy", "scipy", "av", "pyarrow", "typer", "rerun-sdk", "mediapipe", "ultralytics", "torch", "torchvision"):
+        typer.echo(f"  {dist:<15} {_version(dist)}")
+    kinect = _version("pyk4a")
+    typer.echo(f"  {'pyk4a':<15} {kinect}" + ("  (extra [kinect]: Azure Kinect capture unavailable)" if kinect == "not installed" else ""))
+    for line in _opencv_lines():
+        typer.echo(line)
+    rig_path = default_rig_path() if rig is None else rig
+    the_rig = load_rig(rig_path)
+    typer.echo(f"rig: {rig_path}  (world = {the_rig.world_camera})")
+    for cam in the_rig:
+        c = cam.center_world
+        typer.echo(
+            f"  {cam.name:<8} {cam.kind:<4} {cam.width}x{cam.height}  fx {cam.K[0, 0]:.1f} fy {cam.K[1, 1]:.1f}  "
+            f"centre ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}) m"
+        )
+    proc = load_procedure(procedure, settings or ())
+    typer.echo(f"procedure: {procedure or 'packaged default'}  {proc.name!r}")
+    typer.echo(f"  stages:  {', '.join(f'{s.id} {s.name}' for s in proc.stages)}")
+    for a in proc.actions:
+        typer.echo(f"  action {a.id}: {a.name} ({a.motion}, area {a.area}, stage {a.from_stage} -> {a.to_stage})")
+    typer.echo("settings:")
+    for key, value, help_text in settings_table(proc.settings):
+        typer.echo(f"  {key:<40} {value!r:<8} {help_text}")
+    from analysis.pipeline import STEPS
+
+    typer.echo("analysis steps: " + " -> ".join(s.name for s in STEPS))
+
+
+class _RichReporter:
+    """Draws one progress bar per step at the terminal."""
+
+    def __init__(self) -> None:
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.console = Console(stderr=True)
+        self.progress = Progress(
+            TextColumn("{task.description:<12}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(), console=self.console
+        )
+        self.tasks: dict[str, int] = {}
+
+    def step_started(self, step, reason: str) -> None:
+        self.progress.start()
+        self.tasks[step.name] = self.progress.add_task(step.name, total=None)
+        logging.getLogger("asmcheck").info("%s: running (%s)", step.name, reason)
+
+    def step_progress(self, step, done: int, total: int) -> None:
+        self.progress.update(self.tasks[step.name], completed=done, total=total)
+
+    def step_finished(self, step, outcome) -> None:
+        if step.name in self.tasks:
+            task = self.progress.tasks[self.tasks[step.name]]
+            self.progress.update(self.tasks[step.name], completed=task.total or 1, total=task.total or 1)
+            self.progress.stop()
+        if outcome.status == "skipped":
+            typer.echo(f"{step.name}: up to date, skipped")
+        else:
+            typer.echo(f"{step.name}: done in {outcome.seconds:.2f} s ({outcome.reason})")
+            for line in outcome.lines:
+                typer.echo(f"  {line}")
+
+
+@app.command()
+def analyze(
+    session: SessionArg,
+    from_step: Annotated[str | None, typer.Option("--from", help="Rerun this step and every later one.", show_default=False)] = None,
+    force: Annotated[bool, typer.Option("--force", help="Rerun every step, even if up to date.")] = False,
+    procedure: ProcedureOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """Analyse a SESSION: run each step whose outputs are missing or out of date, writing SESSION/analysis/.
+
+    Steps, in order: sync (frame sets across streams by nearest host timestamp).
+    """
+    from analysis.pipeline import run_pipeline
+
+    run_pipeline(session, from_step=from_step, force=force, procedure_path=procedure, overrides=settings or (), reporter=_RichReporter())
+
+
+def main() -> None:
+    """Console-script entry point: runs the app and turns AsmcheckError into exit code 2."""
+    try:
+        app()
+    except AsmcheckError as exc:
+        if _state["debug"]:
+            raise
+        typer.echo(f"asmcheck: error: {exc.message}", err=True)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        typer.echo("asmcheck: interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

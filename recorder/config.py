@@ -1,0 +1,410 @@
+"""The typed procedure configuration: stages, actions, work areas, templates and every setting.
+
+A procedure is a TOML file (the packaged default is ``recorder/default_procedure.toml``). It is
+parsed into frozen dataclasses; validation names the bad key, the expected type or range and the
+file. Command-line overrides (``--set settings.fusion.depth_weight=0.3``) are applied to the
+parsed TOML before validation, so they are checked the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import sys
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from recorder.errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+PROCEDURE_SCHEMA_VERSION = 1
+
+
+def _setting(default: Any, help: str, *, min: float | None = None, max: float | None = None, min_exclusive: bool = False) -> Any:
+    """A dataclass field with a help text and an optional numeric range."""
+    return field(default=default, metadata={"help": help, "min": min, "max": max, "min_exclusive": min_exclusive})
+
+
+# --- settings --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SyncSettings:
+    """How frames of different streams are grouped into frame sets."""
+
+    tolerance_periods: float = _setting(
+        0.5, "largest accepted offset from a frame set's reference time, in reference frame periods", min=0.0, max=1.0, min_exclusive=True
+    )
+    reference: str = _setting("", "stream whose frames define the frame sets; empty: the stream with the lowest frame rate")
+
+
+@dataclass(frozen=True)
+class KeypointSettings:
+    """MediaPipe hand landmarker settings (thesis 3.1.3)."""
+
+    detection_confidence: float = _setting(0.9, "minimum hand detection confidence (thesis: 0.9)", min=0.0, max=1.0)
+    max_hands: int = _setting(1, "number of hands MediaPipe looks for (thesis: 1)", min=1, max=4)
+
+
+@dataclass(frozen=True)
+class FusionSettings:
+    """Multi-view + depth fusion of 3D keypoints (thesis 3.1.2)."""
+
+    depth_weight: float = _setting(0.2, "weight lambda of the Kinect depth residual (thesis: 0.2)", min=0.0)
+
+
+@dataclass(frozen=True)
+class SmoothingSettings:
+    """Sliding-window temporal smoothing of 3D keypoints (thesis 3.1.4)."""
+
+    window: int = _setting(5, "window size W in frame sets (thesis: 5)", min=1)
+
+
+@dataclass(frozen=True)
+class StageSettings:
+    """Multi-view sliding YOLO group state logic (thesis 3.2.4)."""
+
+    n_stable: int = _setting(10, "consecutive frame sets of a non-central consensus before a transition (thesis: 10)", min=1)
+    consensus: Literal["all", "majority"] = _setting("all", "how many views must agree: all (thesis) or a majority")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Every tunable setting, grouped by analysis step."""
+
+    sync: SyncSettings = field(default_factory=SyncSettings)
+    keypoints: KeypointSettings = field(default_factory=KeypointSettings)
+    fusion: FusionSettings = field(default_factory=FusionSettings)
+    smoothing: SmoothingSettings = field(default_factory=SmoothingSettings)
+    stages: StageSettings = field(default_factory=StageSettings)
+
+
+# --- the procedure ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One assembly stage (a state of the workpiece)."""
+
+    id: int = _setting(None, "stage number, 1..N in order", min=1)
+    name: str = _setting(None, "short name")
+    description: str = _setting("", "what the workpiece looks like at this stage")
+
+
+@dataclass(frozen=True)
+class WorkArea:
+    """A box on the table, world frame, metres (a part bin or the fixture)."""
+
+    id: int = _setting(None, "area number", min=0)
+    name: str = _setting(None, "short name")
+    center_m: tuple[float, float, float] = _setting(None, "box centre, world frame, metres")
+    size_m: tuple[float, float, float] = _setting(None, "box edge lengths, metres")
+
+
+@dataclass(frozen=True)
+class Action:
+    """The work that takes the workpiece from one stage to the next."""
+
+    id: int = _setting(None, "action number, 1..N-1 in order", min=1)
+    name: str = _setting(None, "short name")
+    from_stage: int = _setting(None, "stage before the action", min=1)
+    to_stage: int = _setting(None, "stage after the action", min=1)
+    area: int = _setting(None, "work area the part is taken from", min=0)
+    motion: Literal["place", "insert", "screw"] = _setting("place", "how the part is joined")
+    prompt: str = _setting("", "what the operator is told before the action")
+
+
+@dataclass(frozen=True)
+class Templates:
+    """Where the standard (correct) executions of the actions are kept."""
+
+    dir: str = _setting("templates", "folder of registered templates, relative to the procedure file")
+
+
+@dataclass(frozen=True)
+class Procedure:
+    """A whole assembly procedure with its settings."""
+
+    name: str = _setting(None, "procedure name")
+    schema_version: int = _setting(PROCEDURE_SCHEMA_VERSION, "procedure file format version", min=1)
+    stages: tuple[Stage, ...] = _setting(None, "the stages, in assembly order")
+    actions: tuple[Action, ...] = _setting(None, "the actions between consecutive stages")
+    areas: tuple[WorkArea, ...] = _setting(None, "work areas (part bins)")
+    fixture: WorkArea | None = field(default=None, metadata={"help": "where the workpiece is assembled"})
+    templates: Templates = field(default_factory=Templates, metadata={"help": "template storage"})
+    settings: Settings = field(default_factory=Settings, metadata={"help": "every tunable setting"})
+
+    def stage(self, stage_id: int) -> Stage:
+        """The stage with this id."""
+        for stage in self.stages:
+            if stage.id == stage_id:
+                return stage
+        raise KeyError(stage_id)
+
+    def area(self, area_id: int) -> WorkArea:
+        """The work area with this id."""
+        for area in self.areas:
+            if area.id == area_id:
+                return area
+        raise KeyError(area_id)
+
+
+# --- TOML -> dataclasses ---------------------------------------------------------------------
+
+_MISSING = object()
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is int:
+        return "an integer"
+    if tp is float:
+        return "a number"
+    if tp is str:
+        return "a string"
+    if tp is bool:
+        return "true or false"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            inner = args[0]
+            return "a list of tables" if dataclasses.is_dataclass(inner) else f"a list of {_type_name(inner)[2:]}s"
+        return f"a list of {len(args)} numbers"
+    if dataclasses.is_dataclass(tp):
+        return "a table"
+    return str(tp)
+
+
+def _range_text(meta: Mapping[str, Any]) -> str:
+    lo, hi = meta.get("min"), meta.get("max")
+    parts = []
+    if lo is not None:
+        parts.append(f"> {lo}" if meta.get("min_exclusive") else f">= {lo}")
+    if hi is not None:
+        parts.append(f"<= {hi}")
+    return " and ".join(parts)
+
+
+def _convert(tp: Any, value: Any, key: str, meta: Mapping[str, Any], path: Path) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _convert(args[0], value, key, meta, path)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(path, f"{key}: expected a table, got {value!r}")
+        return _build(tp, value, key, path)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(path, f"{key}: expected {_type_name(tp)}, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{key}[{i}]", {}, path) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(path, f"{key}: expected {_type_name(tp)}, got {len(value)} values")
+        return tuple(_convert(a, v, f"{key}[{i}]", {}, path) for i, (a, v) in enumerate(zip(args, value)))
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(path, f"{key}: expected {_type_name(tp)}, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(path, f"{key}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(path, f"{key}: expected a string, got {value!r}")
+        return value
+    if tp in (int, float):
+        ok = (isinstance(value, int) and not isinstance(value, bool)) or (tp is float and isinstance(value, float))
+        if not ok:
+            raise ConfigError(path, f"{key}: expected {_type_name(tp)}, got {value!r}")
+        number = tp(value)
+        if tp is float and not math.isfinite(number):
+            raise ConfigError(path, f"{key}: expected a finite number, got {value!r}")
+        lo, hi = meta.get("min"), meta.get("max")
+        too_low = lo is not None and (number <= lo if meta.get("min_exclusive") else number < lo)
+        if too_low or (hi is not None and number > hi):
+            raise ConfigError(path, f"{key}: expected {_type_name(tp)} {_range_text(meta)}, got {value!r}")
+        return number
+    raise TypeError(f"unsupported setting type {tp!r} for {key}")
+
+
+def _build(cls: type, data: Mapping[str, Any], prefix: str, path: Path) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in fields:
+            full = f"{prefix}.{key}" if prefix else key
+            close = difflib.get_close_matches(key, list(fields), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else f" (expected one of: {', '.join(fields)})"
+            raise ConfigError(path, f"unknown key {full!r}{hint}")
+    kwargs = {}
+    for name, f in fields.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name in data:
+            kwargs[name] = _convert(hints[name], data[name], key, f.metadata, path)
+        elif f.default is None and typing.get_origin(hints[name]) not in (typing.Union, types.UnionType):
+            raise ConfigError(path, f"missing key {key!r}: {_type_name(hints[name])}, {f.metadata.get('help', '')}".rstrip(", "))
+    return cls(**kwargs)
+
+
+def _check_procedure(proc: Procedure, path: Path) -> None:
+    ids = [s.id for s in proc.stages]
+    if ids != list(range(1, len(ids) + 1)):
+        raise ConfigError(path, f"stages: ids must be 1..{len(ids)} in order, got {ids}")
+    if len(ids) < 2:
+        raise ConfigError(path, "stages: a procedure needs at least 2 stages")
+    area_ids = [a.id for a in proc.areas]
+    if len(set(area_ids)) != len(area_ids):
+        raise ConfigError(path, f"areas: ids must be unique, got {area_ids}")
+    for i, area in enumerate(proc.areas):
+        if min(area.size_m) <= 0:
+            raise ConfigError(path, f"areas[{i}].size_m: edge lengths must be > 0, got {list(area.size_m)}")
+    if len(proc.actions) != len(ids) - 1:
+        raise ConfigError(path, f"actions: expected {len(ids) - 1} actions (one between each pair of consecutive stages), got {len(proc.actions)}")
+    for i, action in enumerate(proc.actions):
+        if action.id != i + 1:
+            raise ConfigError(path, f"actions[{i}].id: expected {i + 1}, got {action.id}")
+        if (action.from_stage, action.to_stage) != (i + 1, i + 2):
+            raise ConfigError(path, f"actions[{i}]: expected from_stage = {i + 1} and to_stage = {i + 2}, got {action.from_stage} -> {action.to_stage}")
+        if action.area not in area_ids:
+            raise ConfigError(path, f"actions[{i}].area: no work area with id {action.area} (areas: {area_ids})")
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse ``KEY=VALUE`` (VALUE in TOML syntax; bare words are strings) into ``(key, value)``."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(None, f"--set {text!r}: expected KEY=VALUE, e.g. settings.fusion.depth_weight=0.3")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def _apply_override(data: dict[str, Any], key: str, value: Any) -> None:
+    node = data
+    parts = key.split(".")
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(None, f"--set {key}: {part!r} is not a table")
+        node = child
+    node[parts[-1]] = value
+
+
+def procedure_from_dict(data: Mapping[str, Any], path: str | Path = "<procedure>", overrides: Sequence[str] = ()) -> Procedure:
+    """Validate parsed TOML (plus ``KEY=VALUE`` overrides) into a :class:`Procedure`."""
+    path = Path(path)
+    merged = _deep_copy(dict(data))
+    for text in overrides:
+        _apply_override(merged, *parse_override(text))
+    proc = _build(Procedure, merged, "", path)
+    if proc.schema_version != PROCEDURE_SCHEMA_VERSION:
+        raise ConfigError(path, f"schema_version: expected {PROCEDURE_SCHEMA_VERSION}, got {proc.schema_version}")
+    _check_procedure(proc, path)
+    return proc
+
+
+def _deep_copy(data: Any) -> Any:
+    if isinstance(data, dict):
+        return {k: _deep_copy(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_deep_copy(v) for v in data]
+    return data
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file, raising :class:`ConfigError` that names the file on any problem."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(path, "procedure file not found") from None
+    except OSError as exc:
+        raise ConfigError(path, f"cannot read: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, f"not valid TOML: {exc}") from None
+
+
+def load_procedure(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Procedure:
+    """Load and validate a procedure file; ``None`` loads the packaged default."""
+    path = default_procedure_path() if path is None else Path(path)
+    return procedure_from_dict(read_toml(path), path, overrides)
+
+
+def default_procedure_path() -> Path:
+    """Path of the packaged default procedure (6 stages, 5 actions)."""
+    return Path(__file__).with_name("default_procedure.toml")
+
+
+def settings_table(obj: Any = None, prefix: str = "settings") -> list[tuple[str, Any, str]]:
+    """Flatten settings into ``(key, value, help)`` rows, e.g. for ``asmcheck info``."""
+    obj = Settings() if obj is None else obj
+    rows: list[tuple[str, Any, str]] = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        key = f"{prefix}.{f.name}"
+        if dataclasses.is_dataclass(value):
+            rows.extend(settings_table(value, key))
+        else:
+            rows.append((key, value, f.metadata.get("help", "")))
+    return rows
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def _toml_lines(obj: Any, prefix: str) -> list[str]:
+    scalars, tables, arrays = [], [], []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        if value is None:
+            continue
+        if dataclasses.is_dataclass(value):
+            tables.append((key, value))
+        elif isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
+            arrays.append((key, value))
+        else:
+            scalars.append(f"{f.name} = {_toml_value(value)}")
+    lines = list(scalars)
+    for key, items in arrays:
+        for item in items:
+            lines += ["", f"[[{key}]]", *_toml_lines(item, key)]
+    for key, table in tables:
+        sub = _toml_lines(table, key)
+        if sub and sub[0] and not sub[0].startswith("["):
+            lines += ["", f"[{key}]"]
+        lines += sub
+    return lines
+
+
+def procedure_to_toml(proc: Procedure) -> str:
+    """Write a procedure (with every setting, defaults included) as TOML text."""
+    return "\n".join(_toml_lines(proc, "")).strip() + "\n"

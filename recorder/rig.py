@@ -1,0 +1,430 @@
+"""The camera rig model: frozen Camera and Rig dataclasses, JSON (de)serialisation, projection.
+
+Frames and units
+----------------
+- World frame = the Kinect colour camera frame (x right, y down, z forward), metres.
+- Extrinsics are world-to-camera, as in OpenCV: ``x_cam = R @ X_world + t``.
+- Distortion follows OpenCV's model, with 4, 5 or 8 coefficients
+  ``(k1, k2, p1, p2[, k3[, k4, k5, k6]])``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recorder.arrays import check_shape
+from recorder.errors import CalibrationError
+
+RIG_SCHEMA_VERSION = 1
+CAMERA_KINDS = ("rgbd", "rgb")
+_DIST_LENGTHS = (4, 5, 8)
+
+
+def _frozen(array: Any, dtype: type = np.float64) -> np.ndarray:
+    out = np.array(array, dtype=dtype)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """One calibrated camera.
+
+    Attributes
+    ----------
+    name
+        Stream name, e.g. ``"kinect"``, ``"left"``, ``"right"``.
+    kind
+        ``"rgbd"`` for a colour camera with registered depth, ``"rgb"`` otherwise.
+    width, height
+        Image size in pixels.
+    K
+        ``(3, 3)`` intrinsic matrix, pixels.
+    dist
+        ``(D,)`` OpenCV distortion coefficients, D in {4, 5, 8}.
+    R
+        ``(3, 3)`` rotation, world to camera.
+    t
+        ``(3,)`` translation, world to camera, metres.
+    """
+
+    name: str
+    kind: str
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+
+    def __post_init__(self) -> None:
+        for attr, shape in (("K", (3, 3)), ("R", (3, 3)), ("t", (3,))):
+            value = _frozen(getattr(self, attr))
+            check_shape(f"{self.name}.{attr}", value, shape)
+            object.__setattr__(self, attr, value)
+        dist = _frozen(self.dist)
+        if dist.ndim != 1 or dist.shape[0] not in _DIST_LENGTHS:
+            raise ValueError(f"{self.name}.dist: expected 4, 5 or 8 coefficients, got shape {dist.shape}")
+        object.__setattr__(self, "dist", dist)
+        if self.kind not in CAMERA_KINDS:
+            raise ValueError(f"{self.name}.kind: expected one of {CAMERA_KINDS}, got {self.kind!r}")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"{self.name}: image size must be positive, got {self.width}x{self.height}")
+        if not np.all(np.isfinite(self.K)) or not np.all(np.isfinite(self.dist)):
+            raise ValueError(f"{self.name}: intrinsics must be finite")
+        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or not np.allclose(self.K[2], [0.0, 0.0, 1.0]):
+            raise ValueError(f"{self.name}.K: expected positive focal lengths and last row (0, 0, 1)")
+        if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-6) or np.linalg.det(self.R) < 0:
+            raise ValueError(f"{self.name}.R: not a rotation matrix (R @ R.T != I or det(R) < 0)")
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """``(width, height)`` in pixels."""
+        return (self.width, self.height)
+
+    @property
+    def projection_matrix(self) -> np.ndarray:
+        """``(3, 4)`` matrix ``K @ [R | t]`` (distortion not included)."""
+        return self.K @ np.hstack([self.R, self.t[:, None]])
+
+    @property
+    def cam_from_world(self) -> np.ndarray:
+        """``(4, 4)`` homogeneous transform, world to camera frame."""
+        out = np.eye(4)
+        out[:3, :3] = self.R
+        out[:3, 3] = self.t
+        return out
+
+    @property
+    def world_from_cam(self) -> np.ndarray:
+        """``(4, 4)`` homogeneous transform, camera to world frame."""
+        out = np.eye(4)
+        out[:3, :3] = self.R.T
+        out[:3, 3] = -self.R.T @ self.t
+        return out
+
+    @property
+    def center_world(self) -> np.ndarray:
+        """``(3,)`` optical centre in the world frame, metres."""
+        return -self.R.T @ self.t
+
+
+@dataclass(frozen=True)
+class Rig:
+    """The calibrated cameras of one station.
+
+    Attributes
+    ----------
+    cameras
+        The cameras, in stream order.
+    world_camera
+        Name of the camera whose frame is the world frame (its pose is the identity).
+    source
+        Free text saying where the calibration came from.
+    metadata
+        Free-form extra information (e.g. a calibration quality report).
+    """
+
+    cameras: tuple[Camera, ...]
+    world_camera: str
+    source: str = ""
+    metadata: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        if self.world_camera not in names:
+            raise ValueError(f"world_camera {self.world_camera!r} is not one of the cameras {names}")
+        world = self[self.world_camera]
+        if not (np.allclose(world.R, np.eye(3), atol=1e-9) and np.allclose(world.t, 0.0, atol=1e-9)):
+            raise ValueError(f"world camera {world.name!r} must have R = I and t = 0")
+
+    def __getitem__(self, name: str) -> Camera:
+        for camera in self.cameras:
+            if camera.name == name:
+                return camera
+        raise KeyError(f"no camera named {name!r} in the rig (cameras: {self.names})")
+
+    def __iter__(self) -> Iterator[Camera]:
+        return iter(self.cameras)
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Camera names in order."""
+        return tuple(c.name for c in self.cameras)
+
+
+def look_at(center_world: Sequence[float], target_world: Sequence[float], down_world: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera ``(R, t)`` of a camera at ``center_world`` looking at ``target_world``.
+
+    Parameters
+    ----------
+    center_world, target_world
+        ``(3,)`` metres, world frame.
+    down_world
+        ``(3,)`` direction that should appear as image "down" (camera +y), world frame.
+
+    Returns
+    -------
+    R : ``(3, 3)``, t : ``(3,)`` metres.
+    """
+    c = np.asarray(center_world, dtype=float)
+    z = np.asarray(target_world, dtype=float) - c
+    z /= np.linalg.norm(z)
+    d = np.asarray(down_world, dtype=float)
+    y = d - (d @ z) * z
+    norm = np.linalg.norm(y)
+    if norm < 1e-9:
+        raise ValueError("down_world is parallel to the viewing direction")
+    y /= norm
+    x = np.cross(y, z)
+    R = np.stack([x, y, z])
+    return R, -R @ c
+
+
+def _distort_normalized(camera: Camera, xy: np.ndarray) -> np.ndarray:
+    """Apply OpenCV distortion to ``(N, 2)`` normalised image coordinates."""
+    k = np.zeros(8)
+    k[: camera.dist.shape[0]] = camera.dist
+    k1, k2, p1, p2, k3, k4, k5, k6 = k
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([xd, yd], axis=-1)
+
+
+def project(camera: Camera, points_world: np.ndarray) -> np.ndarray:
+    """Project world points to pixels, with lens distortion.
+
+    Parameters
+    ----------
+    camera
+        The camera.
+    points_world
+        ``(N, 3)`` metres, world frame. NaN rows stay NaN.
+
+    Returns
+    -------
+    ``(N, 2)`` pixels. Points at or behind the camera plane (z_cam <= 0) are NaN.
+    """
+    points_world = check_shape("points_world", np.asarray(points_world, dtype=float), ("N", 3))
+    cam = points_world @ camera.R.T + camera.t
+    z = cam[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xy = cam[:, :2] / z[:, None]
+    xy[~(z > 0)] = np.nan
+    xyd = _distort_normalized(camera, xy)
+    K = camera.K
+    u = K[0, 0] * xyd[:, 0] + K[0, 1] * xyd[:, 1] + K[0, 2]
+    v = K[1, 1] * xyd[:, 1] + K[1, 2]
+    return np.stack([u, v], axis=-1)
+
+
+def undistort_points(camera: Camera, points_px: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """Remove lens distortion from pixel coordinates.
+
+    Parameters
+    ----------
+    camera
+        The camera.
+    points_px
+        ``(N, 2)`` distorted pixels. NaN rows stay NaN.
+    iterations
+        Fixed-point iterations (OpenCV's method); 20 reaches sub-micropixel accuracy for
+        the distortion of ordinary lenses.
+
+    Returns
+    -------
+    ``(N, 2)`` normalised, undistorted image coordinates ``(x / z, y / z)`` in the camera frame.
+    Multiply by K to get ideal pixels (see :func:`normalized_to_pixels`).
+    """
+    points_px = check_shape("points_px", np.asarray(points_px, dtype=float), ("N", 2))
+    K = camera.K
+    yd = (points_px[:, 1] - K[1, 2]) / K[1, 1]
+    xd = (points_px[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    distorted = np.stack([xd, yd], axis=-1)
+    k = np.zeros(8)
+    k[: camera.dist.shape[0]] = camera.dist
+    k1, k2, p1, p2, k3, k4, k5, k6 = k
+    xy = distorted.copy()
+    for _ in range(iterations):
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        icdist = (1 + r2 * (k4 + r2 * (k5 + r2 * k6))) / (1 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        xy = np.stack([(xd - dx) * icdist, (yd - dy) * icdist], axis=-1)
+    return xy
+
+
+def normalized_to_pixels(camera: Camera, xy: np.ndarray) -> np.ndarray:
+    """Map ``(N, 2)`` normalised image coordinates to ideal (undistorted) pixels with K."""
+    xy = check_shape("xy", np.asarray(xy, dtype=float), ("N", 2))
+    K = camera.K
+    return np.stack([K[0, 0] * xy[:, 0] + K[0, 1] * xy[:, 1] + K[0, 2], K[1, 1] * xy[:, 1] + K[1, 2]], axis=-1)
+
+
+# --- JSON -------------------------------------------------------------------------------------
+
+
+def camera_to_dict(camera: Camera) -> dict[str, Any]:
+    """JSON-ready dict of one camera."""
+    return {
+        "name": camera.name,
+        "kind": camera.kind,
+        "image_size": [camera.width, camera.height],
+        "K": camera.K.tolist(),
+        "dist": camera.dist.tolist(),
+        "R": camera.R.tolist(),
+        "t_m": camera.t.tolist(),
+    }
+
+
+def rig_to_dict(rig: Rig) -> dict[str, Any]:
+    """JSON-ready dict of a rig (the format of ``calibration.json``)."""
+    return {
+        "schema_version": RIG_SCHEMA_VERSION,
+        "units": "metres",
+        "convention": "x_cam = R @ X_world + t; world = frame of world_camera",
+        "world_camera": rig.world_camera,
+        "source": rig.source,
+        "cameras": [camera_to_dict(c) for c in rig.cameras],
+        "metadata": rig.metadata,
+    }
+
+
+_CAMERA_KEYS = {"name", "kind", "image_size", "K", "dist", "R", "t_m"}
+_RIG_KEYS = {"schema_version", "units", "convention", "world_camera", "source", "cameras", "metadata"}
+
+
+def _numbers(path: Path, where: str, value: Any, shape: tuple[int, ...] | None) -> np.ndarray:
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise CalibrationError(path, f"{where}: expected numbers, got {value!r}") from None
+    if shape is not None and array.shape != shape:
+        raise CalibrationError(path, f"{where}: expected shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise CalibrationError(path, f"{where}: values must be finite")
+    return array
+
+
+def rig_from_dict(data: Any, path: str | Path = "<rig>") -> Rig:
+    """Build a Rig from the parsed JSON of a calibration file.
+
+    Raises
+    ------
+    CalibrationError
+        Naming the file and the bad key.
+    """
+    path = Path(path)
+    if not isinstance(data, dict):
+        raise CalibrationError(path, "expected a JSON object at the top level")
+    unknown = sorted(set(data) - _RIG_KEYS)
+    if unknown:
+        raise CalibrationError(path, f"unknown key {unknown[0]!r} (expected some of {sorted(_RIG_KEYS)})")
+    version = data.get("schema_version")
+    if version != RIG_SCHEMA_VERSION:
+        raise CalibrationError(path, f"schema_version: expected {RIG_SCHEMA_VERSION}, got {version!r}")
+    if data.get("units", "metres") != "metres":
+        raise CalibrationError(path, f"units: expected 'metres', got {data.get('units')!r}")
+    cams_raw = data.get("cameras")
+    if not isinstance(cams_raw, list) or not cams_raw:
+        raise CalibrationError(path, "cameras: expected a non-empty list")
+    cameras = []
+    for i, raw in enumerate(cams_raw):
+        where = f"cameras[{i}]"
+        if not isinstance(raw, dict):
+            raise CalibrationError(path, f"{where}: expected an object")
+        missing = sorted(_CAMERA_KEYS - set(raw))
+        if missing:
+            raise CalibrationError(path, f"{where}: missing key {missing[0]!r}")
+        unknown = sorted(set(raw) - _CAMERA_KEYS)
+        if unknown:
+            raise CalibrationError(path, f"{where}: unknown key {unknown[0]!r}")
+        size = raw["image_size"]
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(s, int) and not isinstance(s, bool) for s in size)):
+            raise CalibrationError(path, f"{where}.image_size: expected [width, height] integers, got {size!r}")
+        if not isinstance(raw["name"], str) or not raw["name"]:
+            raise CalibrationError(path, f"{where}.name: expected a non-empty string")
+        try:
+            cameras.append(
+                Camera(
+                    name=raw["name"],
+                    kind=raw["kind"],
+                    width=size[0],
+                    height=size[1],
+                    K=_numbers(path, f"{where}.K", raw["K"], (3, 3)),
+                    dist=_numbers(path, f"{where}.dist", raw["dist"], None),
+                    R=_numbers(path, f"{where}.R", raw["R"], (3, 3)),
+                    t=_numbers(path, f"{where}.t_m", raw["t_m"], (3,)),
+                )
+            )
+        except ValueError as exc:
+            raise CalibrationError(path, f"{where}: {exc}") from None
+    metadata = data.get("metadata", {})
+    if not isinstance(metadata, dict):
+        raise CalibrationError(path, "metadata: expected an object")
+    source = data.get("source", "")
+    if not isinstance(source, str):
+        raise CalibrationError(path, "source: expected a string")
+    try:
+        return Rig(cameras=tuple(cameras), world_camera=data.get("world_camera"), source=source, metadata=metadata)
+    except ValueError as exc:
+        raise CalibrationError(path, str(exc)) from None
+
+
+def load_rig(path: str | Path) -> Rig:
+    """Read a calibration JSON file.
+
+    Raises
+    ------
+    CalibrationError
+        If the file is missing, not JSON, or not a valid rig.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CalibrationError(path, "calibration file not found") from None
+    except OSError as exc:
+        raise CalibrationError(path, f"cannot read: {exc.strerror}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CalibrationError(path, f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    return rig_from_dict(data, path)
+
+
+def save_rig(rig: Rig, path: str | Path) -> Path:
+    """Write a rig as JSON atomically (temporary file, then rename). Returns the path."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(rig_to_dict(rig), indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+def default_rig_path() -> Path:
+    """Path of the packaged default rig, ``calib_data/default_rig.json``."""
+    import calib_data
+
+    return Path(calib_data.__file__).with_name("default_rig.json")
+
+
+def default_rig() -> Rig:
+    """The packaged default rig: Kinect colour 1920x1080 overhead, webcams 1024x576 left and right."""
+    return load_rig(default_rig_path())
+

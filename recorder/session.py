@@ -1,0 +1,671 @@
+"""The SESSION directory: writer and reader (the contract between record, analyze and review).
+
+Layout (schema version 1)::
+
+    SESSION/
+      session.json            schema version, status, start time, station, procedure, streams,
+                              software versions, frames written and dropped per stream
+      calibration.json        the rig used (copied in: a session is self-contained)
+      procedure.toml          stages, areas, actions and every setting used
+      streams/<name>-NNNNNN.mkv   numbered segments per stream (see recorder.video)
+      streams/<name>.ts.csv   frame_index,host_time_ns,device_time_ns (device empty where none)
+      events.jsonl            prompts, stage changes, operator start/stop, faults
+      ground_truth/           simulator only
+      analysis/               written by analyze
+
+``session.json`` is replaced atomically: status ``recording`` while the writer runs, then
+``complete`` or ``aborted``. A reader that finds ``recording`` knows the writer died and reads
+what reached the disk, reporting the session as incomplete.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import math
+import os
+import platform
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recorder.config import Procedure, load_procedure, procedure_to_toml
+from recorder.errors import SessionError
+from recorder.rig import Rig, load_rig, save_rig
+from recorder.video import (
+    COLOUR_CODECS,
+    DEPTH_CODECS,
+    SegmentedVideoWriter,
+    VideoFormat,
+    count_decodable_frames,
+    decode_segment,
+    fsync_path,
+    segment_name,
+)
+
+logger = logging.getLogger(__name__)
+
+SESSION_SCHEMA_VERSION = 1
+STATUSES = ("recording", "complete", "aborted")
+STREAM_KINDS = ("colour", "depth")
+TS_HEADER = "frame_index,host_time_ns,device_time_ns"
+
+
+def _now_utc() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of Python and the packages that shape what is written."""
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for dist in ("asmcheck", "numpy", "av", "opencv-python-headless", "pyk4a"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", encoding="utf-8") as fh:
+        json.dump(data, fh, indent=2)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    tmp.replace(path)
+
+
+@dataclass(frozen=True)
+class StreamSpec:
+    """One stream to record.
+
+    Attributes
+    ----------
+    name
+        Stream name, also the file stem (``kinect``, ``kinect_depth``, ``left``, ``right``).
+    kind
+        ``"colour"`` or ``"depth"``.
+    camera
+        Name of the rig camera the stream belongs to (depth is registered to that colour camera).
+    width, height, fps
+        Frame size in pixels and nominal rate.
+    codec
+        Defaults to ``mjpeg`` for colour and ``ffv1`` for depth.
+    quality
+        MJPEG quantiser or H.264 CRF.
+    """
+
+    name: str
+    kind: str
+    camera: str
+    width: int
+    height: int
+    fps: float
+    codec: str = ""
+    quality: int = 3
+
+    def __post_init__(self) -> None:
+        if self.kind not in STREAM_KINDS:
+            raise ValueError(f"stream {self.name!r}: kind must be one of {STREAM_KINDS}, got {self.kind!r}")
+        if not self.codec:
+            object.__setattr__(self, "codec", "mjpeg" if self.kind == "colour" else "ffv1")
+        allowed = COLOUR_CODECS if self.kind == "colour" else DEPTH_CODECS
+        if self.codec not in allowed:
+            raise ValueError(f"stream {self.name!r}: codec for {self.kind} must be one of {allowed}, got {self.codec!r}")
+        if not self.name.replace("_", "").isalnum():
+            raise ValueError(f"stream name must be letters, digits and '_', got {self.name!r}")
+        if self.fps <= 0 or self.width <= 0 or self.height <= 0:
+            raise ValueError(f"stream {self.name!r}: fps and size must be positive")
+
+    @property
+    def format(self) -> VideoFormat:
+        """The video format of the stream's files."""
+        return VideoFormat(self.width, self.height, self.fps, self.codec, self.quality)
+
+    @property
+    def period_ns(self) -> int:
+        """Nominal frame period in nanoseconds."""
+        return round(1e9 / self.fps)
+
+
+def default_streams(rig: Rig, fps: float = 30.0) -> tuple[StreamSpec, ...]:
+    """The streams of a rig: colour for every camera, plus depth for each ``rgbd`` camera."""
+    out = []
+    for cam in rig:
+        out.append(StreamSpec(cam.name, "colour", cam.name, cam.width, cam.height, fps))
+        if cam.kind == "rgbd":
+            out.append(StreamSpec(f"{cam.name}_depth", "depth", cam.name, cam.width, cam.height, fps))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class StreamInfo:
+    """A stream as described by ``session.json``."""
+
+    spec: StreamSpec
+    segment_frames: int
+    frames_written: int | None
+    frames_dropped: int
+
+    @property
+    def name(self) -> str:
+        """Stream name."""
+        return self.spec.name
+
+    @property
+    def timestamps_file(self) -> str:
+        """Path of the timestamp table, relative to the session."""
+        return f"streams/{self.name}.ts.csv"
+
+    @property
+    def file_pattern(self) -> str:
+        """Path pattern of the segments, relative to the session."""
+        return f"streams/{self.name}-NNNNNN.mkv"
+
+
+def _stream_to_json(info: StreamInfo) -> dict[str, Any]:
+    s = info.spec
+    return {
+        "name": s.name,
+        "kind": s.kind,
+        "camera": s.camera,
+        "width": s.width,
+        "height": s.height,
+        "fps": s.fps,
+        "codec": s.codec,
+        "quality": s.quality,
+        "container": "matroska",
+        "file": info.file_pattern,
+        "segment_frames": info.segment_frames,
+        "timestamps": info.timestamps_file,
+        "frames_written": info.frames_written,
+        "frames_dropped": info.frames_dropped,
+    }
+
+
+@dataclass
+class _StreamState:
+    spec: StreamSpec
+    video: SegmentedVideoWriter
+    ts: Any
+    dropped: int = 0
+    last_host_ns: int | None = None
+
+
+class SessionWriter:
+    """Write one SESSION directory.
+
+    Use :meth:`create`; write frames with :meth:`write`; end with :meth:`close` (or use it as a
+    context manager: an exception closes the session as ``aborted``).
+    """
+
+    def __init__(self, path: Path, meta: dict[str, Any], streams: dict[str, _StreamState]) -> None:
+        self.path = path
+        self._meta = meta
+        self._streams = streams
+        self._events = (path / "events.jsonl").open("a", encoding="utf-8")
+        self._closed = False
+
+    @classmethod
+    def create(
+        cls,
+        path: str | Path,
+        rig: Rig,
+        procedure: Procedure,
+        streams: Sequence[StreamSpec],
+        station: str = "",
+        segment_s: float = 1.0,
+        mode: str = "assembly",
+    ) -> SessionWriter:
+        """Create a new session folder and open one writer per stream.
+
+        Parameters
+        ----------
+        path
+            The SESSION folder; it must not exist yet or be empty (nothing is overwritten).
+        rig, procedure
+            Copied into the session as ``calibration.json`` and ``procedure.toml``.
+        streams
+            What will be recorded; each stream's camera must be in the rig.
+        station
+            Free text naming the station.
+        segment_s
+            Seconds per video segment: the most a crash can lose.
+        mode
+            ``"assembly"`` or ``"calibration"``.
+        """
+        path = Path(path)
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise SessionError(path, "already exists and is not empty; choose a new session folder (nothing was overwritten)")
+        names = [s.name for s in streams]
+        if not streams or len(set(names)) != len(names):
+            raise ValueError(f"streams must be non-empty with unique names, got {names}")
+        for spec in streams:
+            if spec.camera not in rig.names:
+                raise ValueError(f"stream {spec.name!r}: camera {spec.camera!r} is not in the rig {rig.names}")
+        (path / "streams").mkdir(parents=True, exist_ok=True)
+        save_rig(rig, path / "calibration.json")
+        (path / "procedure.toml").write_text(procedure_to_toml(procedure), encoding="utf-8")
+        states: dict[str, _StreamState] = {}
+        infos = []
+        for spec in streams:
+            seg = max(1, round(segment_s * spec.fps))
+            ts = (path / "streams" / f"{spec.name}.ts.csv").open("w", encoding="utf-8")
+            ts.write(TS_HEADER + "\n")
+            ts.flush()
+            states[spec.name] = _StreamState(spec, SegmentedVideoWriter(path / "streams", spec.name, spec.format, seg), ts)
+            infos.append(StreamInfo(spec, seg, None, 0))
+        meta = {
+            "schema_version": SESSION_SCHEMA_VERSION,
+            "status": "recording",
+            "mode": mode,
+            "start_time_utc": _now_utc(),
+            "start_host_ns": time.monotonic_ns(),
+            "end_time_utc": None,
+            "station": station,
+            "procedure": procedure.name,
+            "calibration": "calibration.json",
+            "streams": [_stream_to_json(i) for i in infos],
+            "software": software_versions(),
+        }
+        _write_json_atomic(path / "session.json", meta)
+        fsync_path(path)
+        logger.info("session %s: recording %s", path, ", ".join(names))
+        return cls(path, meta, states)
+
+    @property
+    def stream_names(self) -> tuple[str, ...]:
+        """Names of the streams being written."""
+        return tuple(self._streams)
+
+    def write(self, stream: str, image: np.ndarray, host_time_ns: int, device_time_ns: int | None = None) -> int:
+        """Append one frame to a stream and return its frame index.
+
+        Parameters
+        ----------
+        stream
+            Stream name.
+        image
+            BGR uint8 ``(H, W, 3)`` (colour) or uint16 ``(H, W)`` millimetres, 0 = invalid (depth).
+        host_time_ns
+            Host monotonic clock at capture, int nanoseconds; must increase within a stream.
+        device_time_ns
+            The device's own timestamp, where it has one.
+        """
+        if self._closed:
+            raise RuntimeError(f"session {self.path} is closed")
+        state = self._streams[stream]
+        host_time_ns = int(host_time_ns)
+        if state.last_host_ns is not None and host_time_ns <= state.last_host_ns:
+            raise ValueError(f"{stream}: host_time_ns must increase ({host_time_ns} after {state.last_host_ns})")
+        index = state.video.frames_written
+        state.video.write(image)
+        state.last_host_ns = host_time_ns
+        state.ts.write(f"{index},{host_time_ns},{'' if device_time_ns is None else int(device_time_ns)}\n")
+        state.ts.flush()
+        if state.video.at_segment_boundary:
+            os.fsync(state.ts.fileno())
+        return index
+
+    def record_drop(self, stream: str, count: int = 1) -> None:
+        """Count frames a source captured but could not write (e.g. a full queue)."""
+        self._streams[stream].dropped += count
+
+    def event(self, kind: str, host_time_ns: int | None = None, **data: Any) -> None:
+        """Append one event (prompt, stage change, fault, ...) to ``events.jsonl``."""
+        record = {"host_time_ns": time.monotonic_ns() if host_time_ns is None else int(host_time_ns), "kind": kind, **data}
+        self._events.write(json.dumps(record) + "\n")
+        self._events.flush()
+
+    def close(self, status: str = "complete") -> Path:
+        """Close every stream and mark the session ``complete`` (or ``aborted``)."""
+        if status not in ("complete", "aborted"):
+            raise ValueError(f"status must be 'complete' or 'aborted', got {status!r}")
+        if self._closed:
+            return self.path
+        for state in self._streams.values():
+            state.video.close()
+            state.ts.flush()
+            os.fsync(state.ts.fileno())
+            state.ts.close()
+        self._events.close()
+        streams = []
+        for entry in self._meta["streams"]:
+            state = self._streams[entry["name"]]
+            streams.append({**entry, "frames_written": state.video.frames_written, "frames_dropped": state.dropped})
+        self._meta.update(status=status, end_time_utc=_now_utc(), streams=streams)
+        _write_json_atomic(self.path / "session.json", self._meta)
+        fsync_path(self.path)
+        self._closed = True
+        logger.info("session %s: %s", self.path, status)
+        return self.path
+
+    def __enter__(self) -> SessionWriter:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        self.close("complete" if exc_type is None else "aborted")
+
+
+# --- reading ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Timestamps:
+    """The timestamp table of one stream.
+
+    Attributes
+    ----------
+    frame_index
+        ``(N,)`` int64.
+    host_time_ns
+        ``(N,)`` int64 nanoseconds, host monotonic clock.
+    device_time_ns
+        ``(N,)`` int64 nanoseconds, the device clock; meaningful only where ``device_valid``.
+    device_valid
+        ``(N,)`` bool.
+    """
+
+    frame_index: np.ndarray
+    host_time_ns: np.ndarray
+    device_time_ns: np.ndarray
+    device_valid: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.frame_index.shape[0])
+
+    def head(self, n: int) -> Timestamps:
+        """The first ``n`` rows."""
+        return Timestamps(self.frame_index[:n], self.host_time_ns[:n], self.device_time_ns[:n], self.device_valid[:n])
+
+
+def read_timestamps(path: Path) -> Timestamps:
+    """Read a ``.ts.csv`` table; a truncated last line (a crash mid-write) is dropped.
+
+    Raises
+    ------
+    SessionError
+        If the file is missing or malformed.
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SessionError(path, "timestamp file missing") from None
+    lines = text.split("\n")
+    if not lines or lines[0].strip() != TS_HEADER:
+        raise SessionError(path, f"not a timestamp table: expected the header {TS_HEADER!r}")
+    body = lines[1:]
+    if body and not text.endswith("\n"):
+        body = body[:-1]  # the last line was cut short by a crash
+    body = [ln for ln in body if ln]
+    n = len(body)
+    frame_index = np.empty(n, np.int64)
+    host = np.empty(n, np.int64)
+    device = np.zeros(n, np.int64)
+    valid = np.zeros(n, bool)
+    for i, line in enumerate(body):
+        parts = line.split(",")
+        try:
+            if len(parts) != 3:
+                raise ValueError
+            frame_index[i] = int(parts[0])
+            host[i] = int(parts[1])
+            if parts[2]:
+                device[i] = int(parts[2])
+                valid[i] = True
+        except ValueError:
+            raise SessionError(path, f"line {i + 2}: expected 'frame_index,host_time_ns,device_time_ns', got {line!r}") from None
+    if n and not np.array_equal(frame_index, np.arange(n)):
+        raise SessionError(path, "frame_index must count 0, 1, 2, ... without gaps")
+    if n > 1 and np.any(np.diff(host) <= 0):
+        raise SessionError(path, "host_time_ns must increase")
+    return Timestamps(frame_index, host, device, valid)
+
+
+def _parse_stream(entry: Any, where: str, path: Path) -> StreamInfo:
+    if not isinstance(entry, dict):
+        raise SessionError(path, f"{where}: expected an object")
+    try:
+        spec = StreamSpec(
+            name=entry["name"],
+            kind=entry["kind"],
+            camera=entry["camera"],
+            width=int(entry["width"]),
+            height=int(entry["height"]),
+            fps=float(entry["fps"]),
+            codec=entry["codec"],
+            quality=int(entry.get("quality", 3)),
+        )
+        seg = int(entry["segment_frames"])
+        written = entry.get("frames_written")
+        written = None if written is None else int(written)
+        dropped = int(entry.get("frames_dropped", 0))
+    except KeyError as exc:
+        raise SessionError(path, f"{where}: missing key {exc.args[0]!r}") from None
+    except (TypeError, ValueError) as exc:
+        raise SessionError(path, f"{where}: {exc}") from None
+    if seg < 1:
+        raise SessionError(path, f"{where}.segment_frames: expected >= 1, got {seg}")
+    return StreamInfo(spec, seg, written, dropped)
+
+
+@dataclass
+class Session:
+    """A SESSION folder opened for reading (see :func:`open_session`).
+
+    Attributes
+    ----------
+    path
+        The folder.
+    meta
+        The parsed ``session.json``.
+    streams
+        Stream descriptions by name, in recording order.
+    complete
+        False if the writer did not finish (crash, kill, power loss) or aborted.
+    problems
+        Human-readable notes on what is incomplete.
+    """
+
+    path: Path
+    meta: dict[str, Any]
+    streams: dict[str, StreamInfo]
+    complete: bool
+    problems: list[str] = field(default_factory=list)
+    _timestamps: dict[str, Timestamps] = field(default_factory=dict, repr=False)
+
+    @property
+    def status(self) -> str:
+        """``recording`` (writer never finished), ``complete`` or ``aborted``."""
+        return self.meta["status"]
+
+    @property
+    def analysis_dir(self) -> Path:
+        """``SESSION/analysis``."""
+        return self.path / "analysis"
+
+    def rig(self) -> Rig:
+        """The calibration the session was recorded with."""
+        return load_rig(self.path / "calibration.json")
+
+    def procedure(self, overrides: Sequence[str] = ()) -> Procedure:
+        """The procedure and settings the session was recorded with (plus overrides)."""
+        return load_procedure(self.path / "procedure.toml", overrides)
+
+    def timestamps(self, stream: str) -> Timestamps:
+        """Timestamp table of a stream, cut to the frames that can be read."""
+        return self._timestamps[stream]
+
+    def frame_count(self, stream: str) -> int:
+        """Number of readable frames of a stream."""
+        return len(self._timestamps[stream])
+
+    def _segments(self, info: StreamInfo) -> list[Path]:
+        return sorted((self.path / "streams").glob(f"{info.name}-[0-9][0-9][0-9][0-9][0-9][0-9].mkv"))
+
+    def frames(self, stream: str, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+        """Decode frames ``start .. stop-1`` of a stream in order.
+
+        Yields BGR uint8 ``(H, W, 3)`` for colour, uint16 ``(H, W)`` millimetres for depth.
+        """
+        info = self.streams[stream]
+        n = self.frame_count(stream)
+        stop = n if stop is None else min(stop, n)
+        seg = info.segment_frames
+        index = start
+        while index < stop:
+            k = index // seg
+            path = self.path / "streams" / segment_name(info.name, k)
+            tolerant = False
+            if not path.exists():
+                path = path.with_name(path.name + ".part")
+                tolerant = True
+            for image in decode_segment(path, info.spec.format, skip=index - k * seg, tolerant=tolerant):
+                yield image
+                index += 1
+                if index >= stop:
+                    return
+            if index < (k + 1) * seg and index < stop:
+                raise SessionError(path, f"segment ends at frame {index}, expected frames up to {min(stop, (k + 1) * seg) - 1}")
+
+    def read_frame(self, stream: str, index: int) -> np.ndarray:
+        """Decode one frame."""
+        if not 0 <= index < self.frame_count(stream):
+            raise IndexError(f"{stream}: frame {index} out of range 0..{self.frame_count(stream) - 1}")
+        return next(self.frames(stream, index, index + 1))
+
+    def events(self) -> list[dict[str, Any]]:
+        """The events log (a line cut short by a crash is skipped)."""
+        path = self.path / "events.jsonl"
+        if not path.exists():
+            return []
+        out = []
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                logger.warning("%s: skipped a damaged line", path)
+        return out
+
+
+def open_session(path: str | Path) -> Session:
+    """Open a SESSION folder for reading and check it against the contract.
+
+    A session whose writer did not finish opens with ``complete = False`` and every frame that
+    reached the disk; a missing or corrupt file raises :class:`SessionError` naming it.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise SessionError(path, "session folder not found")
+    if not path.is_dir():
+        raise SessionError(path, "not a folder (a SESSION is a folder with session.json)")
+    meta_path = path / "session.json"
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SessionError(meta_path, "missing: this folder is not an asmcheck session") from None
+    except json.JSONDecodeError as exc:
+        raise SessionError(meta_path, f"corrupt JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    if not isinstance(meta, dict):
+        raise SessionError(meta_path, "expected a JSON object")
+    version = meta.get("schema_version")
+    if not isinstance(version, int) or version < 1:
+        raise SessionError(meta_path, f"schema_version: expected a positive integer, got {version!r}")
+    if version > SESSION_SCHEMA_VERSION:
+        raise SessionError(meta_path, f"schema_version {version} is newer than this asmcheck reads ({SESSION_SCHEMA_VERSION}); upgrade asmcheck")
+    status = meta.get("status")
+    if status not in STATUSES:
+        raise SessionError(meta_path, f"status: expected one of {STATUSES}, got {status!r}")
+    raw_streams = meta.get("streams")
+    if not isinstance(raw_streams, list) or not raw_streams:
+        raise SessionError(meta_path, "streams: expected a non-empty list")
+    streams = {}
+    for i, entry in enumerate(raw_streams):
+        info = _parse_stream(entry, f"streams[{i}]", meta_path)
+        streams[info.name] = info
+    for name in ("calibration.json", "procedure.toml"):
+        if not (path / name).is_file():
+            raise SessionError(path / name, "missing from the session")
+    session = Session(path, meta, streams, complete=status == "complete")
+    if status == "recording":
+        session.problems.append("the writer did not finish (status 'recording'): reading what reached the disk")
+    elif status == "aborted":
+        session.problems.append("the recording was aborted")
+    for info in streams.values():
+        session._timestamps[info.name] = _readable_timestamps(session, info)
+    return session
+
+
+def _readable_timestamps(session: Session, info: StreamInfo) -> Timestamps:
+    ts_path = session.path / info.timestamps_file
+    ts = read_timestamps(ts_path)
+    seg = info.segment_frames
+    closed = session._segments(info)
+    expected_closed = len(ts) // seg
+    if session.status != "recording":
+        if info.frames_written is not None and info.frames_written != len(ts):
+            raise SessionError(ts_path, f"has {len(ts)} rows but session.json says {info.frames_written} frames were written")
+        needed = math.ceil(len(ts) / seg)
+        for k in range(needed):
+            seg_path = session.path / "streams" / segment_name(info.name, k)
+            if not seg_path.is_file():
+                raise SessionError(seg_path, f"stream file missing (stream {info.name!r}, frames {k * seg}..{min(len(ts), (k + 1) * seg) - 1})")
+        return ts
+    # Unfinished: closed segments must be contiguous from 0; then maybe one .part segment.
+    n_closed = 0
+    for k, seg_path in enumerate(closed):
+        if seg_path.name != segment_name(info.name, k):
+            break
+        n_closed = k + 1
+    readable = n_closed * seg
+    part = session.path / "streams" / (segment_name(info.name, n_closed) + ".part")
+    if part.is_file():
+        readable += count_decodable_frames(part, info.spec.format)
+    n = min(readable, len(ts))
+    if n < len(ts) or expected_closed > n_closed:
+        session.problems.append(f"{info.name}: {n} of {len(ts)} timestamped frames readable")
+    return ts.head(n)
+
+
+def session_summary(session: Session) -> list[str]:
+    """Lines describing a session for the terminal."""
+    meta = session.meta
+    lines = [
+        f"session   {session.path}",
+        f"status    {session.status}{'' if session.complete else '  (INCOMPLETE)'}",
+        f"started   {meta.get('start_time_utc')}  station {meta.get('station') or '-'}  mode {meta.get('mode', 'assembly')}",
+        f"procedure {meta.get('procedure')}",
+    ]
+    for info in session.streams.values():
+        ts = session.timestamps(info.name)
+        dur = (ts.host_time_ns[-1] - ts.host_time_ns[0]) / 1e9 if len(ts) > 1 else 0.0
+        rate = (len(ts) - 1) / dur if dur > 0 else float("nan")
+        s = info.spec
+        lines.append(
+            f"  {info.name:<14} {s.kind:<6} {s.width}x{s.height} {s.codec:<5} {len(ts):>6} frames  {dur:7.2f} s  "
+            f"{rate:5.1f} fps (nominal {s.fps:g})  dropped {info.frames_dropped}"
+        )
+    lines += [f"  note: {p}" for p in session.problems]
+    return lines
+
+
+__all__ = [
+    "SESSION_SCHEMA_VERSION",
+    "Session",
+    "SessionWriter",
+    "StreamInfo",
+    "StreamSpec",
+    "Timestamps",
+    "default_streams",
+    "open_session",
+    "read_timestamps",
+    "session_summary",
+    "software_versions",
+]

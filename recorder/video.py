@@ -1,0 +1,205 @@
+"""Crash-safe video streams: each stream is a series of numbered Matroska segments.
+
+A segment holds ``segment_frames`` frames (default one second). While it is being written it is
+called ``<stem>-NNNNNN.mkv.part``; when full it is closed, fsynced and renamed to
+``<stem>-NNNNNN.mkv``. A writer killed at any moment therefore leaves every closed segment intact,
+and the open ``.part`` segment readable up to what reached the disk. Colour is Motion-JPEG
+(intra-only, cheap to encode, every frame decodable on its own) or H.264; depth is FFV1
+``gray16le``, lossless and exact for uint16 millimetres.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import av
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+COLOUR_CODECS = ("mjpeg", "h264")
+DEPTH_CODECS = ("ffv1",)
+_PIX_FMT = {"mjpeg": "yuvj420p", "h264": "yuv420p", "ffv1": "gray16le"}
+_FF_QP2LAMBDA = 118
+
+
+def segment_name(stem: str, index: int) -> str:
+    """File name of segment ``index`` of the stream with file stem ``stem``."""
+    return f"{stem}-{index:06d}.mkv"
+
+
+def fsync_path(path: Path) -> None:
+    """fsync a file or directory by path (best effort on filesystems that refuse directories)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@dataclass(frozen=True)
+class VideoFormat:
+    """What a stream holds: size, nominal rate and codec.
+
+    Attributes
+    ----------
+    width, height
+        Pixels.
+    fps
+        Nominal frames per second (the container time base; true times are in the timestamp table).
+    codec
+        ``"mjpeg"`` or ``"h264"`` for colour (BGR uint8 ``(H, W, 3)``), ``"ffv1"`` for depth
+        (uint16 ``(H, W)``).
+    quality
+        MJPEG quantiser (2 best .. 31 worst) or H.264 CRF; ignored by FFV1, which is lossless.
+    """
+
+    width: int
+    height: int
+    fps: float
+    codec: str
+    quality: int = 3
+
+    @property
+    def is_depth(self) -> bool:
+        """True for 16-bit depth streams."""
+        return self.codec in DEPTH_CODECS
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        """Shape of one frame as an array."""
+        return (self.height, self.width) if self.is_depth else (self.height, self.width, 3)
+
+    @property
+    def frame_dtype(self) -> type:
+        """dtype of one frame as an array."""
+        return np.uint16 if self.is_depth else np.uint8
+
+
+class SegmentedVideoWriter:
+    """Write frames of one stream into numbered, crash-safe Matroska segments.
+
+    Parameters
+    ----------
+    folder
+        Directory for the segment files.
+    stem
+        File stem, e.g. ``"kinect"`` gives ``kinect-000000.mkv``, ...
+    fmt
+        Size, rate and codec.
+    segment_frames
+        Frames per segment; a crash loses at most the frames of the open segment that had not
+        reached the disk.
+    """
+
+    def __init__(self, folder: Path, stem: str, fmt: VideoFormat, segment_frames: int) -> None:
+        if segment_frames < 1:
+            raise ValueError(f"segment_frames must be >= 1, got {segment_frames}")
+        if fmt.codec not in COLOUR_CODECS + DEPTH_CODECS:
+            raise ValueError(f"unknown codec {fmt.codec!r}; expected one of {COLOUR_CODECS + DEPTH_CODECS}")
+        self.folder = Path(folder)
+        self.stem = stem
+        self.fmt = fmt
+        self.segment_frames = segment_frames
+        self.frames_written = 0
+        self.segments_closed = 0
+        self._container: av.container.OutputContainer | None = None
+        self._stream: av.video.stream.VideoStream | None = None
+        self._part: Path | None = None
+
+    def _open_segment(self) -> None:
+        index = self.frames_written // self.segment_frames
+        self._part = self.folder / (segment_name(self.stem, index) + ".part")
+        self._container = av.open(str(self._part), mode="w", format="matroska")
+        rate = round(self.fmt.fps) if float(self.fmt.fps).is_integer() else self.fmt.fps
+        stream = self._container.add_stream(self.fmt.codec, rate=rate)
+        stream.width = self.fmt.width
+        stream.height = self.fmt.height
+        stream.pix_fmt = _PIX_FMT[self.fmt.codec]
+        cc = stream.codec_context
+        if self.fmt.codec == "mjpeg":
+            cc.qscale = True
+            cc.global_quality = self.fmt.quality * _FF_QP2LAMBDA
+        elif self.fmt.codec == "h264":
+            cc.options = {"crf": str(self.fmt.quality), "preset": "veryfast", "g": str(self.segment_frames)}
+        elif self.fmt.codec == "ffv1":
+            cc.options = {"level": "3", "g": "1", "slicecrc": "1"}
+        self._stream = stream
+
+    def _close_segment(self) -> None:
+        assert self._container is not None and self._stream is not None and self._part is not None
+        for packet in self._stream.encode():
+            self._container.mux(packet)
+        self._container.close()
+        fsync_path(self._part)
+        final = self._part.with_suffix("")  # drop ".part"
+        self._part.replace(final)
+        fsync_path(self.folder)
+        self.segments_closed += 1
+        self._container = self._stream = self._part = None
+
+    def write(self, image: np.ndarray) -> None:
+        """Append one frame: BGR uint8 ``(H, W, 3)`` for colour, uint16 ``(H, W)`` mm for depth."""
+        if image.shape != self.fmt.frame_shape or image.dtype != self.fmt.frame_dtype:
+            raise ValueError(
+                f"{self.stem}: expected a {np.dtype(self.fmt.frame_dtype).name} frame of shape {self.fmt.frame_shape}, "
+                f"got {image.dtype.name} {image.shape}"
+            )
+        if self._container is None:
+            self._open_segment()
+        assert self._container is not None and self._stream is not None
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="gray16le" if self.fmt.is_depth else "bgr24")
+        frame.pts = self.frames_written % self.segment_frames
+        for packet in self._stream.encode(frame):
+            self._container.mux(packet)
+        self.frames_written += 1
+        if self.frames_written % self.segment_frames == 0:
+            self._close_segment()
+
+    @property
+    def at_segment_boundary(self) -> bool:
+        """True when every frame written so far is in a closed, fsynced segment."""
+        return self._container is None
+
+    def close(self) -> None:
+        """Close the open segment, if any."""
+        if self._container is not None:
+            self._close_segment()
+
+
+def decode_segment(path: Path, fmt: VideoFormat, skip: int = 0, tolerant: bool = False) -> Iterator[np.ndarray]:
+    """Decode the frames of one segment file, skipping the first ``skip``.
+
+    With ``tolerant``, decoding stops quietly at the first damaged or truncated packet (for the
+    ``.part`` segment a crashed writer left); otherwise such an error propagates.
+    """
+    try:
+        container = av.open(str(path), mode="r")
+    except av.error.FFmpegError:
+        if tolerant:
+            return
+        raise
+    with container:
+        try:
+            for i, frame in enumerate(container.decode(video=0)):
+                if i < skip:
+                    continue
+                if fmt.is_depth:
+                    yield frame.to_ndarray(format="gray16le")
+                else:
+                    yield frame.to_ndarray(format="bgr24")
+        except (av.error.FFmpegError, EOFError):
+            if not tolerant:
+                raise
+            logger.debug("stopped at a damaged packet in %s", path)
+
+
+def count_decodable_frames(path: Path, fmt: VideoFormat) -> int:
+    """Number of frames of a (possibly truncated) segment that decode."""
+    return sum(1 for _ in decode_segment(path, fmt, tolerant=True))

@@ -78,8 +78,8 @@ class Camera:
             raise ValueError(f"{self.name}: image size must be positive, got {self.width}x{self.height}")
         if not np.all(np.isfinite(self.K)) or not np.all(np.isfinite(self.dist)):
             raise ValueError(f"{self.name}: intrinsics must be finite")
-        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or not np.allclose(self.K[2], [0.0, 0.0, 1.0]):
-            raise ValueError(f"{self.name}.K: expected positive focal lengths and last row (0, 0, 1)")
+        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or not np.allclose(self.K[2], [0.0, 0.0, 1.0]) or self.K[0, 1] != 0 or self.K[1, 0] != 0:
+            raise ValueError(f"{self.name}.K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (OpenCV's model has no skew)")
         if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-6) or np.linalg.det(self.R) < 0:
             raise ValueError(f"{self.name}.R: not a rotation matrix (R @ R.T != I or det(R) < 0)")
 
@@ -227,7 +227,7 @@ def project(camera: Camera, points_world: np.ndarray) -> np.ndarray:
     xy[~(z > 0)] = np.nan
     xyd = _distort_normalized(camera, xy)
     K = camera.K
-    u = K[0, 0] * xyd[:, 0] + K[0, 1] * xyd[:, 1] + K[0, 2]
+    u = K[0, 0] * xyd[:, 0] + K[0, 2]
     v = K[1, 1] * xyd[:, 1] + K[1, 2]
     return np.stack([u, v], axis=-1)
 
@@ -253,7 +253,7 @@ def undistort_points(camera: Camera, points_px: np.ndarray, iterations: int = 20
     points_px = check_shape("points_px", np.asarray(points_px, dtype=float), ("N", 2))
     K = camera.K
     yd = (points_px[:, 1] - K[1, 2]) / K[1, 1]
-    xd = (points_px[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    xd = (points_px[:, 0] - K[0, 2]) / K[0, 0]
     distorted = np.stack([xd, yd], axis=-1)
     k = np.zeros(8)
     k[: camera.dist.shape[0]] = camera.dist
@@ -273,7 +273,7 @@ def normalized_to_pixels(camera: Camera, xy: np.ndarray) -> np.ndarray:
     """Map ``(N, 2)`` normalised image coordinates to ideal (undistorted) pixels with K."""
     xy = check_shape("xy", np.asarray(xy, dtype=float), ("N", 2))
     K = camera.K
-    return np.stack([K[0, 0] * xy[:, 0] + K[0, 1] * xy[:, 1] + K[0, 2], K[1, 1] * xy[:, 1] + K[1, 2]], axis=-1)
+    return np.stack([K[0, 0] * xy[:, 0] + K[0, 2], K[1, 1] * xy[:, 1] + K[1, 2]], axis=-1)
 
 
 # --- JSON -------------------------------------------------------------------------------------

@@ -1,8 +1,8 @@
 """Write ``calib_data/default_rig.json``, the embedded default rig (run once; the JSON is committed).
 
 Geometry: the Kinect colour camera (the world frame) looks straight down at a table 0.8 m below it;
-the two webcams stand 0.6 m to the left and right of the work area centre, 0.45 m above the table,
-looking at it from about 0.78 m. Intrinsics are of the order of a real rig (Azure Kinect colour at
+the two webcams stand 0.7 m to the left and right of the work area centre, 0.4 m above the table,
+looking at it from about 0.8 m. Intrinsics are of the order of a real rig (Azure Kinect colour at
 1080p, Logitech C920 at 1024x576).
 """
 
@@ -17,7 +17,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from recorder.rig import Camera, Rig, look_at, save_rig
 
-TABLE_CENTER_WORLD = np.array([0.0, 0.0, 0.8])
 DOWN_WORLD = np.array([0.0, 0.0, 1.0])  # gravity: the Kinect looks down, so world +z points down
 
 
@@ -33,8 +32,8 @@ def main() -> None:
         t=np.zeros(3),
     )
     webcams = []
-    for name, x, dist in (("left", -0.6, [0.102, -0.231, 0.0011, 0.0007, 0.094]), ("right", 0.6, [0.095, -0.219, -0.0008, 0.0012, 0.088])):
-        R, t = look_at([x, -0.1, 0.35], TABLE_CENTER_WORLD, DOWN_WORLD)
+    for name, x, dist in (("left", -0.7, [0.102, -0.231, 0.0011, 0.0007, 0.094]), ("right", 0.7, [0.095, -0.219, -0.0008, 0.0012, 0.088])):
+        R, t = look_at([x, -0.05, 0.4], [np.sign(x) * 0.1, -0.05, 0.8], DOWN_WORLD)
         webcams.append(
             Camera(
                 name=name,

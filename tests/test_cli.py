@@ -1,0 +1,111 @@
+"""The CLI edge: built commands listed; every user error is one line naming the file, exit code 2."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import REPO, write_session
+
+ASMCHECK = [sys.executable, "-m", "asmcheck"]
+
+
+def run(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
+    env = {**os.environ, "COLUMNS": "200"}
+    return subprocess.run([*ASMCHECK, *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
+
+
+def _one_line_error(result: subprocess.CompletedProcess, *needles: str) -> None:
+    assert result.returncode == 2, (result.stdout, result.stderr)
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip() and not ln.startswith("WARNING")]
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def test_help_lists_built_commands() -> None:
+    import typer
+
+    from asmcheck.cli import app
+
+    assert sorted(typer.main.get_command(app).commands) == ["analyze", "info"]
+    result = run("--help")
+    assert result.returncode == 0
+    commands = result.stdout[result.stdout.index("Commands"):]
+    listed = [ln.split()[1] for ln in commands.splitlines() if ln.startswith("│ ") and ln.split()[1].isalpha()]
+    assert listed == ["info", "analyze"]
+
+
+def test_info_runs() -> None:
+    result = run("info")
+    assert result.returncode == 0, result.stderr
+    assert "opencv-python-headless (GUI: NONE)" in result.stdout
+    assert "settings.fusion.depth_weight" in result.stdout and "0.2" in result.stdout
+    assert "analysis steps: sync" in result.stdout
+
+
+def test_analyze_and_info_on_a_session(tmp_path: Path) -> None:
+    session = write_session(tmp_path / "s", n_frames=20)
+    result = run("analyze", str(session))
+    assert result.returncode == 0, result.stderr
+    assert "20 frame sets" in result.stdout
+    assert (session / "analysis" / "sync.parquet").exists()
+    assert "up to date, skipped" in run("analyze", str(session)).stdout
+    info = run("info", str(session))
+    assert info.returncode == 0 and "status    complete" in info.stdout
+
+
+def test_missing_path(tmp_path: Path) -> None:
+    _one_line_error(run("analyze", str(tmp_path / "nowhere")), str(tmp_path / "nowhere"), "session folder not found")
+
+
+def test_corrupt_session_json(tmp_path: Path) -> None:
+    session = write_session(tmp_path / "s", n_frames=5)
+    (session / "session.json").write_text('{"schema_version": 1, "sta')
+    _one_line_error(run("analyze", str(session)), str(session / "session.json"), "corrupt JSON")
+
+
+def test_stream_file_missing(tmp_path: Path) -> None:
+    session = write_session(tmp_path / "s", n_frames=5)
+    (session / "streams" / "left-000000.mkv").unlink()
+    _one_line_error(run("info", str(session)), str(session / "streams" / "left-000000.mkv"), "stream file missing")
+
+
+def test_unknown_config_key(tmp_path: Path) -> None:
+    proc = tmp_path / "proc.toml"
+    text = (REPO / "recorder" / "default_procedure.toml").read_text().replace("depth_weight = 0.2", "depth_wieght = 0.2")
+    proc.write_text(text)
+    _one_line_error(run("info", "--procedure", str(proc)), str(proc), "unknown key 'settings.fusion.depth_wieght'")
+    _one_line_error(run("info", "--set", "settings.smoothing.windw=3"), "unknown key 'settings.smoothing.windw'")
+
+
+def test_wrong_type(tmp_path: Path) -> None:
+    proc = tmp_path / "proc.toml"
+    text = (REPO / "recorder" / "default_procedure.toml").read_text().replace("n_stable = 10", 'n_stable = "ten"')
+    proc.write_text(text)
+    _one_line_error(run("info", "--procedure", str(proc)), str(proc), "settings.stages.n_stable: expected an integer, got 'ten'")
+    session = write_session(tmp_path / "s", n_frames=5)
+    _one_line_error(run("analyze", str(session), "--set", "settings.sync.tolerance_periods=abc"), "tolerance_periods: expected a number")
+
+
+def test_bad_rig_file(tmp_path: Path) -> None:
+    rig = tmp_path / "rig.json"
+    data = json.loads((REPO / "calib_data" / "default_rig.json").read_text())
+    data["cameras"][1]["K"] = [[1, 2, 3]]
+    rig.write_text(json.dumps(data))
+    _one_line_error(run("info", "--rig", str(rig)), str(rig), "cameras[1].K: expected shape (3, 3)")
+
+
+def test_debug_shows_traceback(tmp_path: Path) -> None:
+    result = run("--debug", "analyze", str(tmp_path / "nowhere"))
+    assert result.returncode != 0 and "Traceback" in result.stderr and "SessionError" in result.stderr
+
+
+@pytest.mark.parametrize("args", [("analyze",), ("analyze", "--from")])
+def test_usage_errors_exit_2(args) -> None:
+    assert run(*args).returncode == 2

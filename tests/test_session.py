@@ -1,0 +1,172 @@
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO, colour_frame, depth_frame, small_rig, small_streams, write_session
+
+from recorder.config import load_procedure
+from recorder.errors import SessionError
+from recorder.session import SessionWriter, StreamSpec, open_session, read_timestamps, session_summary
+
+
+def test_depth_round_trips_exactly(tmp_path: Path) -> None:
+    path = write_session(tmp_path / "s", n_frames=23, segment_s=0.3)
+    session = open_session(path)
+    spec = session.streams["kinect_depth"].spec
+    frames = list(session.frames("kinect_depth"))
+    assert len(frames) == 23
+    for i, frame in enumerate(frames):
+        assert frame.dtype == np.uint16
+        np.testing.assert_array_equal(frame, depth_frame(spec, i))
+    np.testing.assert_array_equal(session.read_frame("kinect_depth", 17), depth_frame(spec, 17))
+
+
+def test_colour_round_trip_and_metadata(session_dir: Path) -> None:
+    session = open_session(session_dir)
+    assert session.complete and session.status == "complete" and not session.problems
+    assert list(session.streams) == ["kinect", "kinect_depth", "left", "right"]
+    meta = json.loads((session_dir / "session.json").read_text())
+    assert meta["schema_version"] == 1 and meta["streams"][0]["frames_written"] == 40
+    spec = session.streams["left"].spec
+    frames = list(session.frames("left", 5, 12))
+    assert len(frames) == 7
+    for i, frame in zip(range(5, 12), frames):
+        assert frame.shape == (spec.height, spec.width, 3)
+        assert abs(float(frame.mean()) - colour_frame(spec, i).mean()) < 2.0
+    ts = session.timestamps("left")
+    assert len(ts) == 40 and ts.device_valid.all()
+    assert np.all(np.diff(ts.host_time_ns) == round(1e9 / 30))
+    assert session.rig().names == ("kinect", "left", "right")
+    assert session.procedure() == load_procedure()
+    assert any("40 frames" in line for line in session_summary(session))
+
+
+def test_refuses_to_overwrite(session_dir: Path) -> None:
+    before = sorted(p.name for p in session_dir.rglob("*"))
+    rig = small_rig()
+    with pytest.raises(SessionError, match="already exists and is not empty"):
+        SessionWriter.create(session_dir, rig, load_procedure(), small_streams(rig))
+    assert sorted(p.name for p in session_dir.rglob("*")) == before
+
+
+def test_write_rejects_bad_frames_and_clock(tmp_path: Path) -> None:
+    rig = small_rig()
+    streams = small_streams(rig)
+    writer = SessionWriter.create(tmp_path / "s", rig, load_procedure(), streams)
+    with pytest.raises(ValueError, match="expected a uint16 frame"):
+        writer.write("kinect_depth", np.zeros((64, 96), np.float32), 1)
+    writer.write("left", colour_frame(streams[2], 0), 100)
+    with pytest.raises(ValueError, match="must increase"):
+        writer.write("left", colour_frame(streams[2], 1), 100)
+    writer.close()
+    with pytest.raises(ValueError, match="codec for depth"):
+        StreamSpec("d", "depth", "kinect", 8, 8, 30, codec="mjpeg")
+
+
+def test_exception_marks_session_aborted(tmp_path: Path) -> None:
+    rig = small_rig()
+    streams = small_streams(rig)
+    with pytest.raises(RuntimeError), SessionWriter.create(tmp_path / "s", rig, load_procedure(), streams) as writer:
+        writer.write("left", colour_frame(streams[2], 0), 100)
+        raise RuntimeError("camera unplugged")
+    session = open_session(tmp_path / "s")
+    assert session.status == "aborted" and not session.complete
+    assert session.frame_count("left") == 1 and session.frame_count("right") == 0
+
+
+def test_missing_stream_file_is_named(session_dir: Path) -> None:
+    (session_dir / "streams" / "right-000001.mkv").unlink()
+    with pytest.raises(SessionError, match=r"right-000001\.mkv: stream file missing \(stream 'right', frames 15\.\.29\)"):
+        open_session(session_dir)
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda p: (p / "session.json").write_text('{"schema_version": 1, "status": '), "session.json: corrupt JSON"),
+        (lambda p: (p / "session.json").unlink(), "session.json: missing"),
+        (lambda p: (p / "session.json").write_text('{"schema_version": 7, "status": "complete", "streams": []}'), "schema_version 7 is newer"),
+        (lambda p: (p / "streams" / "left.ts.csv").unlink(), r"left\.ts\.csv: timestamp file missing"),
+        (lambda p: (p / "calibration.json").unlink(), r"calibration\.json: missing from the session"),
+    ],
+)
+def test_damaged_session_is_reported(session_dir: Path, damage, message: str) -> None:
+    damage(session_dir)
+    with pytest.raises(SessionError, match=message):
+        open_session(session_dir)
+
+
+def test_truncated_timestamp_line_is_dropped(tmp_path: Path) -> None:
+    path = tmp_path / "x.ts.csv"
+    path.write_text("frame_index,host_time_ns,device_time_ns\n0,100,\n1,200,7\n2,30")
+    ts = read_timestamps(path)
+    assert len(ts) == 2 and ts.device_valid.tolist() == [False, True]
+    path.write_text("frame_index,host_time_ns,device_time_ns\n0,100,\n1,abc,\n")
+    with pytest.raises(SessionError, match="line 3"):
+        read_timestamps(path)
+
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    sys.path.insert(0, {tests!r})
+    from conftest import small_rig, small_streams, colour_frame, depth_frame
+    from recorder.config import load_procedure
+    from recorder.session import SessionWriter
+    rig = small_rig()
+    streams = small_streams(rig)
+    writer = SessionWriter.create({path!r}, rig, load_procedure(), streams, segment_s=0.5)
+    i = 0
+    while True:  # until killed
+        for spec in streams:
+            image = depth_frame(spec, i) if spec.kind == "depth" else colour_frame(spec, i)
+            writer.write(spec.name, image, 10**9 + i * 33_333_333)
+        i += 1
+        print(i, flush=True)
+        time.sleep(0.004)
+    """
+)
+
+
+def test_sigkill_leaves_a_readable_incomplete_session(tmp_path: Path) -> None:
+    path = tmp_path / "killed"
+    code = _CHILD.format(tests=str(REPO / "tests"), path=str(path))
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    written = 0
+    deadline = time.monotonic() + 60
+    try:
+        assert proc.stdout is not None
+        while written < 52 and time.monotonic() < deadline:  # 3 closed segments of 15 frames and part of a 4th
+            line = proc.stdout.readline()
+            if not line:
+                break
+            written = int(line)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert written >= 52, "the writer did not get going"
+    assert (path / "streams" / "left-000002.mkv").exists()
+
+    session = open_session(path)
+    assert not session.complete and session.status == "recording"
+    assert any("did not finish" in p for p in session.problems)
+    for name, info in session.streams.items():
+        n = session.frame_count(name)
+        assert 45 <= n <= written + 1, (name, n, written)
+        frames = list(session.frames(name))
+        assert len(frames) == n
+        for i, frame in enumerate(frames):
+            if info.spec.kind == "depth":
+                np.testing.assert_array_equal(frame, depth_frame(info.spec, i))
+            else:
+                assert abs(float(frame.mean()) - colour_frame(info.spec, i).mean()) < 2.0

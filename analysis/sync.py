@@ -272,10 +272,8 @@ def read_frame_sets(path: Path) -> FrameSets:
 def summary_lines(sets: FrameSets) -> list[str]:
     """A terminal table of the per-stream statistics."""
     lines = [
-        f"{len(sets)} frame sets, reference {sets.reference!r}, tolerance {sets.tolerance_ns / 1e6:.1f} ms, "
-        f"{int(sets.complete.sum())} complete",
-        f"  {'stream':<14}{'frames':>8}{'matched':>9}{'unmatched':>10}{'dropped':>9}{'missing':>9}"
-        f"{'skew med':>10}{'p95':>8}{'max':>8}  (ms)",
+        f"{len(sets)} frame sets, reference {sets.reference!r}, tolerance {sets.tolerance_ns / 1e6:.1f} ms, {int(sets.complete.sum())} complete",
+        f"  {'stream':<14}{'frames':>8}{'matched':>9}{'unmatched':>10}{'dropped':>9}{'missing':>9}{'skew med':>10}{'p95':>8}{'max':>8}  (ms)",
     ]
     for s in sets.stats:
         lines.append(

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from typer.core import TyperGroup
 
 from recorder.errors import AsmcheckError
 
@@ -170,6 +171,64 @@ def analyze(
     from analysis.pipeline import run_pipeline
 
     run_pipeline(session, from_step=from_step, force=force, procedure_path=procedure, overrides=settings or (), reporter=_RichReporter())
+
+
+class _DefaultsToSession(TyperGroup):
+    """``asmcheck simulate OUT ...`` means ``asmcheck simulate session OUT ...``."""
+
+    def parse_args(self, ctx, args: list[str]) -> list[str]:
+        if args and args[0] not in self.commands and args[0] not in ("--help", "-h"):
+            args = ["session", *args]
+        return super().parse_args(ctx, args)
+
+
+simulate_app = typer.Typer(
+    cls=_DefaultsToSession,
+    help="Simulate the station without hardware: `asmcheck simulate OUT` writes a SESSION (three rendered views, registered depth, "
+    "ground truth); `asmcheck simulate calibration OUT` renders chessboard captures.",
+    no_args_is_help=True,
+)
+app.add_typer(simulate_app, name="simulate")
+
+
+def _progress_bar(label: str):
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True))
+
+
+@simulate_app.command("session")
+def simulate_session_cmd(
+    out: Annotated[Path, typer.Argument(help="New SESSION folder to write (must not exist or be empty).", show_default=False)],
+    seed: Annotated[int, typer.Option(help="Scene, timing and noise randomness.")] = 0,
+    scale: Annotated[float, typer.Option(help="Image scale (intrinsics scaled with it); 0.25 renders 16x fewer pixels.")] = 1.0,
+    operator: Annotated[int, typer.Option(help="Simulated operator: hand size, skin, speed and style.")] = 0,
+    deviation: Annotated[str, typer.Option(help="none | skip-stage | swap-order | wrong-motion | incomplete | rework")] = "none",
+    duration: Annotated[float | None, typer.Option(help="Session length in s (default: the operator's natural pace).", show_default=False)] = None,
+    fps: Annotated[float, typer.Option(help="Frame rate of every stream.")] = 30.0,
+    drop_rate: Annotated[float, typer.Option(help="Fraction of frames each camera drops.")] = 0.0,
+    drift_ppm: Annotated[float, typer.Option(help="Kinect device-clock drift against the host, ppm.")] = 80.0,
+    procedure: ProcedureOpt = None,
+    rig: RigOpt = None,
+) -> None:
+    """Render a simulated assembly session in the real SESSION format, with ground truth in OUT/ground_truth/."""
+    from recorder.config import load_procedure
+    from recorder.rig import load_rig
+    from recorder.sim.station import SimOptions, simulate_session
+
+    options = SimOptions(
+        seed=seed, scale=scale, operator=operator, deviation=deviation, duration_s=duration, fps=fps, drop_rate=drop_rate, kinect_drift_ppm=drift_ppm
+    )
+    proc = load_procedure(procedure)
+    the_rig = None if rig is None else load_rig(rig)
+    with _progress_bar("simulate") as bar:
+        task = bar.add_task("render", total=None)
+        result = simulate_session(out, options, proc, the_rig, progress=lambda d, t: bar.update(task, completed=d, total=t))
+    frames = ", ".join(f"{k} {v}" for k, v in result.frames.items())
+    typer.echo(f"wrote {result.path}: {result.duration_s:.1f} s, {frames} frames; deviation {deviation}")
+    for dev in result.truth["deviations"]:
+        typer.echo(f"  deviation: {dev['detail']}")
 
 
 def main() -> None:

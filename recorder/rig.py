@@ -276,6 +276,31 @@ def normalized_to_pixels(camera: Camera, xy: np.ndarray) -> np.ndarray:
     return np.stack([K[0, 0] * xy[:, 0] + K[0, 2], K[1, 1] * xy[:, 1] + K[1, 2]], axis=-1)
 
 
+def scaled_camera(camera: Camera, scale: float) -> Camera:
+    """The same camera delivering images resized by ``scale`` (intrinsics scaled, pixel centres kept).
+
+    Image size becomes ``round(width * scale) x round(height * scale)``; ``fx, fy`` scale with the
+    actual size ratio and the principal point maps as ``(c + 0.5) * s - 0.5``.
+    """
+    if scale <= 0:
+        raise ValueError(f"scale must be > 0, got {scale}")
+    w, h = max(1, round(camera.width * scale)), max(1, round(camera.height * scale))
+    sx, sy = w / camera.width, h / camera.height
+    K = camera.K.copy()
+    K[0, 0] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return Camera(camera.name, camera.kind, w, h, K, camera.dist, camera.R, camera.t)
+
+
+def scaled_rig(rig: Rig, scale: float) -> Rig:
+    """Every camera of a rig scaled by ``scale`` (see :func:`scaled_camera`)."""
+    if scale == 1.0:
+        return rig
+    return Rig(tuple(scaled_camera(c, scale) for c in rig), rig.world_camera, f"{rig.source} (scaled x{scale:g})", dict(rig.metadata))
+
+
 # --- JSON -------------------------------------------------------------------------------------
 
 
@@ -427,4 +452,3 @@ def default_rig_path() -> Path:
 def default_rig() -> Rig:
     """The packaged default rig: Kinect colour 1920x1080 overhead, webcams 1024x576 left and right."""
     return load_rig(default_rig_path())
-

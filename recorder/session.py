@@ -82,6 +82,12 @@ def _write_json_atomic(path: Path, data: Any) -> None:
     tmp.replace(path)
 
 
+def ensure_new_session_dir(path: Path) -> None:
+    """Raise :class:`SessionError` unless ``path`` is absent or an empty folder (nothing is overwritten)."""
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise SessionError(path, "already exists and is not empty; choose a new session folder (nothing was overwritten)")
+
+
 @dataclass(frozen=True)
 class StreamSpec:
     """One stream to record.
@@ -242,8 +248,7 @@ class SessionWriter:
             ``"assembly"`` or ``"calibration"``.
         """
         path = Path(path)
-        if path.exists() and (not path.is_dir() or any(path.iterdir())):
-            raise SessionError(path, "already exists and is not empty; choose a new session folder (nothing was overwritten)")
+        ensure_new_session_dir(path)
         names = [s.name for s in streams]
         if not streams or len(set(names)) != len(names):
             raise ValueError(f"streams must be non-empty with unique names, got {names}")

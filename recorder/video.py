@@ -148,8 +148,7 @@ class SegmentedVideoWriter:
         """Append one frame: BGR uint8 ``(H, W, 3)`` for colour, uint16 ``(H, W)`` mm for depth."""
         if image.shape != self.fmt.frame_shape or image.dtype != self.fmt.frame_dtype:
             raise ValueError(
-                f"{self.stem}: expected a {np.dtype(self.fmt.frame_dtype).name} frame of shape {self.fmt.frame_shape}, "
-                f"got {image.dtype.name} {image.shape}"
+                f"{self.stem}: expected a {np.dtype(self.fmt.frame_dtype).name} frame of shape {self.fmt.frame_shape}, got {image.dtype.name} {image.shape}"
             )
         if self._container is None:
             self._open_segment()

@@ -36,7 +36,7 @@ def test_help_lists_built_commands() -> None:
     assert sorted(typer.main.get_command(app).commands) == ["analyze", "info"]
     result = run("--help")
     assert result.returncode == 0
-    commands = result.stdout[result.stdout.index("Commands"):]
+    commands = result.stdout[result.stdout.index("Commands") :]
     listed = [ln.split()[1] for ln in commands.splitlines() if ln.startswith("│ ") and ln.split()[1].isalpha()]
     assert listed == ["info", "analyze"]
 

@@ -33,7 +33,7 @@ def main() -> None:
     )
     webcams = []
     for name, x, dist in (("left", -0.7, [0.102, -0.231, 0.0011, 0.0007, 0.094]), ("right", 0.7, [0.095, -0.219, -0.0008, 0.0012, 0.088])):
-        R, t = look_at([x, -0.05, 0.4], [np.sign(x) * 0.1, -0.05, 0.8], DOWN_WORLD)
+        R, t = look_at([x, -0.03, 0.4], [np.sign(x) * 0.1, -0.03, 0.76], DOWN_WORLD)
         webcams.append(
             Camera(
                 name=name,

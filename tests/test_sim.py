@@ -1,0 +1,184 @@
+"""The station simulator: truth consistency, determinism, and one test per deviation mode."""
+
+from __future__ import annotations
+
+import filecmp
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recorder.rig import project
+from recorder.session import open_session
+from recorder.sim.hand import HAND_ID
+from recorder.sim.motion import DEVIATIONS
+from recorder.sim.station import SimOptions, build_simulation, depth_mm_clean, depth_sigma_mm, load_truth, simulate_session
+
+FAST = {"scale": 0.1, "fps": 6.0}
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("sim")
+    out = {}
+    for i, mode in enumerate(DEVIATIONS):
+        out[mode] = simulate_session(root / mode, SimOptions(seed=10 + i, deviation=mode, **FAST)).path
+    return out
+
+
+@pytest.fixture(scope="module")
+def detailed(tmp_path_factory) -> Path:
+    """A slightly larger session for the image-level checks."""
+    return simulate_session(tmp_path_factory.mktemp("simd") / "s", SimOptions(seed=3, scale=0.25, fps=4.0, drop_rate=0.05)).path
+
+
+def test_session_is_a_real_session(sessions) -> None:
+    session = open_session(sessions["none"])
+    assert session.complete and list(session.streams) == ["kinect", "kinect_depth", "left", "right"]
+    assert session.streams["kinect"].spec.width == 192 and session.streams["left"].spec.width == 102
+    ts = session.timestamps("kinect")
+    assert ts.device_valid.all() and not session.timestamps("left").device_valid.any()
+    drift = np.diff(ts.device_time_ns.astype(float)) / np.diff(ts.host_time_ns.astype(float))
+    assert abs(np.median(drift) - 1 - 80e-6) < 20e-6
+    frame = session.read_frame("kinect", 10)
+    assert frame.shape == (108, 192, 3) and frame.std() > 5
+    assert any(e["kind"] == "prompt" for e in session.events())
+
+
+def test_projected_truth_equals_2d_truth(detailed) -> None:
+    session = open_session(detailed)
+    rig = session.rig()
+    truth = load_truth(detailed)
+    for name, arrays in truth["arrays"].items():
+        j3, j2 = arrays["joints3d"], arrays["joints2d"]
+        assert j3.shape == (session.frame_count(name), 21, 3)
+        again = project(rig[name], j3.reshape(-1, 3)).reshape(j2.shape)
+        assert np.nanmax(np.abs(again - j2)) < 1e-6
+        np.testing.assert_array_equal(arrays["time_ns"], session.timestamps(name).host_time_ns)
+
+
+def test_drops_leave_gaps(detailed) -> None:
+    session = open_session(detailed)
+    n = {name: session.frame_count(name) for name in ("kinect", "left", "right")}
+    assert len(set(n.values())) > 1 or min(n.values()) < load_truth(detailed)["duration_s"] * 4 - 1
+
+
+def test_depth_is_the_surface_within_the_noise_model(detailed) -> None:
+    session = open_session(detailed)
+    truth = load_truth(detailed)
+    sim = build_simulation(SimOptions(**truth["options"]))
+    view = sim.renderer.views["kinect"]
+    checked = 0
+    for i in range(0, session.frame_count("kinect"), 7):
+        layer = sim.renderer.render("kinect", sim.session_time_s(int(truth["arrays"]["kinect"]["time_ns"][i]))).layer
+        clean = depth_mm_clean(view, layer)
+        measured = session.read_frame("kinect_depth", i).astype(np.float64)
+        hand = (layer.obj == HAND_ID) & (measured > 0)
+        if hand.sum() < 20:
+            continue
+        err = np.abs(measured[hand] - clean[hand])
+        assert np.mean(err <= 4 * depth_sigma_mm(clean[hand]) + 0.5) > 0.99
+        assert abs(np.mean(measured[hand] - clean[hand])) < 1.0
+        checked += 1
+        valid = measured > 0
+        assert 0.5 < valid.mean() < 0.999  # holes exist, but most of the view is measured
+    assert checked >= 5
+
+
+def test_hand_covers_visible_joints(detailed) -> None:
+    truth = load_truth(detailed)
+    sim = build_simulation(SimOptions(**truth["options"]))
+    hits = total = 0
+    for name in ("kinect", "left", "right"):
+        arrays = truth["arrays"][name]
+        for i in range(0, len(arrays["time_ns"]), 5):
+            layer = sim.renderer.render(name, sim.session_time_s(int(arrays["time_ns"][i]))).layer
+            vis = arrays["visible"][i]
+            uv = np.rint(arrays["joints2d"][i][vis]).astype(int)
+            hits += int(np.sum(layer.obj[uv[:, 1], uv[:, 0]] == HAND_ID))
+            total += int(vis.sum())
+    assert total > 500
+    assert hits / total >= 0.9, hits / total
+
+
+def test_same_seed_same_truth_other_seed_differs(tmp_path) -> None:
+    opts = SimOptions(seed=5, scale=0.08, fps=3.0)
+    a = simulate_session(tmp_path / "a", opts).path
+    b = simulate_session(tmp_path / "b", opts).path
+    c = simulate_session(tmp_path / "c", SimOptions(seed=6, scale=0.08, fps=3.0)).path
+    files = sorted(p.name for p in (a / "ground_truth").iterdir())
+    assert len(files) > 20
+    match, mismatch, errors = filecmp.cmpfiles(a / "ground_truth", b / "ground_truth", files, shallow=False)
+    assert mismatch == [] and errors == []
+    _, differ, _ = filecmp.cmpfiles(a / "ground_truth", c / "ground_truth", files, shallow=False)
+    assert "truth.json" in differ and "kinect.joints2d.npy" in differ
+    assert not np.array_equal(open_session(a).read_frame("left", 3), open_session(c).read_frame("left", 3))
+
+
+def _stage_runs(truth: dict) -> list[int]:
+    stages = truth["arrays"]["kinect"]["stage"]
+    return [int(s) for i, s in enumerate(stages) if i == 0 or s != stages[i - 1]]
+
+
+def test_none_is_the_full_procedure(sessions) -> None:
+    truth = load_truth(sessions["none"])
+    assert truth["deviations"] == []
+    assert _stage_runs(truth) == [1, 2, 3, 4, 5, 6]
+    assert [a["action"] for a in truth["actions"]] == [1, 2, 3, 4, 5] and all(a["completed"] for a in truth["actions"])
+    assert any("screw" in a["phases"] for a in truth["actions"] if a["action"] == 5)
+
+
+def test_skip_stage(sessions) -> None:
+    truth = load_truth(sessions["skip-stage"])
+    (dev,) = truth["deviations"]
+    k = dev["action"]
+    assert dev["mode"] == "skip-stage" and k not in [a["action"] for a in truth["actions"]]
+    assert not np.any(truth["arrays"]["kinect"]["parts"] & (1 << (k - 1)))
+    assert max(_stage_runs(truth)) == k
+
+
+def test_swap_order(sessions) -> None:
+    truth = load_truth(sessions["swap-order"])
+    (dev,) = truth["deviations"]
+    k = dev["action"]
+    order = [a["action"] for a in truth["actions"]]
+    assert order.index(k + 1) < order.index(k)
+    assert _stage_runs(truth) == [s for s in range(1, 7) if s != k + 1]
+
+
+def test_wrong_motion(sessions) -> None:
+    truth = load_truth(sessions["wrong-motion"])
+    (dev,) = truth["deviations"]
+    k = dev["action"]
+    phases = next(a["phases"] for a in truth["actions"] if a["action"] == k)
+    assert "detour" in phases or ("screw" not in phases and k == 5)
+    assert _stage_runs(truth) == [1, 2, 3, 4, 5, 6]
+
+
+def test_incomplete(sessions) -> None:
+    truth = load_truth(sessions["incomplete"])
+    (dev,) = truth["deviations"]
+    assert dev["mode"] == "incomplete"
+    last = truth["actions"][-1]
+    assert last["action"] == 5 and not last["completed"]
+    assert _stage_runs(truth) == [1, 2, 3, 4, 5]
+
+
+def test_rework(sessions) -> None:
+    truth = load_truth(sessions["rework"])
+    (dev,) = truth["deviations"]
+    k = dev["action"]
+    runs = _stage_runs(truth)
+    assert runs == [1, 2, 3, 4, 5, 6][:k] + [k + 1, k] + list(range(k + 1, 7))
+    assert [a["kind"] for a in truth["actions"]].count("remove") == 1
+    assert any(c["stage"] == k for c in truth["stage_changes"][k + 1 :])
+
+
+def test_bad_options_are_user_errors(tmp_path) -> None:
+    from recorder.errors import AsmcheckError
+
+    with pytest.raises(AsmcheckError, match="--deviation"):
+        SimOptions(deviation="sideways")
+    with pytest.raises(AsmcheckError, match="too short"):
+        simulate_session(tmp_path / "x", SimOptions(duration_s=3.0, scale=0.1))
+    assert not (tmp_path / "x").exists()

@@ -231,6 +231,30 @@ def simulate_session_cmd(
         typer.echo(f"  deviation: {dev['detail']}")
 
 
+@simulate_app.command("calibration")
+def simulate_calibration_cmd(
+    out: Annotated[Path, typer.Argument(help="New folder for the chessboard images (must not exist or be empty).", show_default=False)],
+    pattern: Annotated[str, typer.Option(help="Inner corners of the board, COLSxROWS.")] = "9x6",
+    square_mm: Annotated[float, typer.Option(help="Edge of one square, mm.")] = 25.0,
+    captures: Annotated[int, typer.Option(help="Images per camera for intrinsics, and synchronised sets for extrinsics.")] = 15,
+    seed: Annotated[int, typer.Option(help="Board poses, blur and noise.")] = 0,
+    scale: Annotated[float, typer.Option(help="Image scale (intrinsics scaled with it).")] = 1.0,
+    blurred: Annotated[float, typer.Option(help="Fraction of images given motion blur (for testing curation).")] = 0.1,
+    rig: RigOpt = None,
+) -> None:
+    """Render chessboard captures for `asmcheck calibrate`: OUT/intrinsics/<camera>/, OUT/extrinsics/<camera>/, OUT/true_rig.json."""
+    from recorder.rig import load_rig
+    from recorder.sim.calibration import parse_pattern, simulate_calibration
+
+    the_rig = None if rig is None else load_rig(rig)
+    cols_rows = parse_pattern(pattern)
+    with _progress_bar("render") as bar:
+        task = bar.add_task("render", total=None)
+        result = simulate_calibration(out, cols_rows, square_mm, captures, seed, scale, blurred, the_rig, progress=lambda d, t: bar.update(task, completed=d, total=t))
+    n_blur = sum(r["blurred"] for r in result.truth["images"])
+    typer.echo(f"wrote {len(result.truth['images'])} images to {result.path} ({n_blur} motion-blurred); true rig in {result.path / 'true_rig.json'}")
+
+
 def main() -> None:
     """Console-script entry point: runs the app and turns AsmcheckError into exit code 2."""
     try:

@@ -182,3 +182,31 @@ def test_bad_options_are_user_errors(tmp_path) -> None:
     with pytest.raises(AsmcheckError, match="too short"):
         simulate_session(tmp_path / "x", SimOptions(duration_s=3.0, scale=0.1))
     assert not (tmp_path / "x").exists()
+
+
+def test_calibration_renders_match_their_truth(tmp_path) -> None:
+    import cv2
+
+    from recorder.rig import load_rig
+    from recorder.sim.calibration import simulate_calibration
+
+    result = simulate_calibration(tmp_path / "cal", (9, 6), 25.0, captures=2, seed=2, scale=0.5, blurred_fraction=0.0)
+    rig = load_rig(tmp_path / "cal" / "true_rig.json")
+    assert rig["kinect"].width == 960
+    found = planned = 0
+    for rec in result.truth["images"]:
+        img = cv2.imread(str(tmp_path / "cal" / rec["file"]), cv2.IMREAD_GRAYSCALE)
+        assert img.shape == (rig[rec["camera"]].height, rig[rec["camera"]].width)
+        if not rec["planned_visible"]:
+            continue
+        planned += 1
+        ok, corners = cv2.findChessboardCorners(img, (9, 6))
+        if not ok:
+            continue
+        corners = cv2.cornerSubPix(img, corners, (5, 5), (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)).reshape(-1, 2)
+        truth = np.array(rec["corners_px"])
+        if np.linalg.norm(corners[0] - truth[0]) > np.linalg.norm(corners[0] - truth[-1]):
+            corners = corners[::-1]  # a symmetric board may be found from either end
+        assert np.median(np.linalg.norm(corners - truth, axis=1)) < 0.5
+        found += 1
+    assert planned == 3 * 2 + 2 * 2 and found >= planned - 1

@@ -63,12 +63,12 @@ class OperatorStyle:
             operator=operator,
             shape=HandShape.sample(rng),
             speed=float(rng.uniform(0.85, 1.2)),
-            arc_m=float(rng.uniform(0.05, 0.09)),
+            arc_m=float(rng.uniform(0.035, 0.06)),
             lateral_m=float(rng.uniform(-0.03, 0.03)),
             pitch_grasp=float(rng.uniform(0.55, 0.8)),
             curl=float(rng.uniform(-1, 1)),
             tremor_m=float(rng.uniform(0.0003, 0.0008)),
-            shoulder=np.array([rng.uniform(0.12, 0.22), rng.uniform(0.5, 0.6), rng.uniform(0.5, 0.58)]),
+            shoulder=np.array([rng.uniform(0.10, 0.2), rng.uniform(0.42, 0.5), rng.uniform(0.64, 0.68)]),
             rest=np.array([rng.uniform(0.02, 0.08), rng.uniform(0.12, 0.16), rng.uniform(0.69, 0.72)]),
         )
 

@@ -1,0 +1,72 @@
+"""How well MediaPipe's hand landmarker sees the simulator's rendered hand (issue 3, item 8).
+
+    .venv/bin/python tools/mediapipe_on_renders.py SESSION [--confidence 0.5]
+
+For each colour stream of a simulated SESSION: the share of frames where MediaPipe finds a hand
+among frames whose truth has at least 10 joints visible, and the 2D error (px, and as a share of
+the true hand's box diagonal) over visible joints of found hands. Reports, sets no target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import mediapipe as mp  # noqa: E402
+from mediapipe.tasks.python import BaseOptions  # noqa: E402
+from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode  # noqa: E402
+
+from analysis.hand_model import resolve  # noqa: E402
+from recorder.session import open_session  # noqa: E402
+from recorder.sim.station import load_truth  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("session", type=Path)
+    parser.add_argument("--confidence", type=float, default=0.5, help="min hand detection confidence (thesis: 0.9)")
+    args = parser.parse_args()
+    session = open_session(args.session)
+    truth = load_truth(args.session)
+    model = resolve()
+    print(f"model: {model.describe()}; session {args.session}; confidence {args.confidence}")
+    for name, arrays in truth["arrays"].items():
+        opts = HandLandmarkerOptions(
+            base_options=BaseOptions(model_asset_path=str(model.path)),
+            running_mode=RunningMode.VIDEO,
+            num_hands=1,
+            min_hand_detection_confidence=args.confidence,
+        )
+        spec = session.streams[name].spec
+        found = eligible = 0
+        errs, rel = [], []
+        with HandLandmarker.create_from_options(opts) as lm:
+            t0 = int(arrays["time_ns"][0])
+            for i, frame in enumerate(session.frames(name)):
+                rgb = np.ascontiguousarray(frame[..., ::-1])
+                res = lm.detect_for_video(mp.Image(image_format=mp.ImageFormat.SRGB, data=rgb), (int(arrays["time_ns"][i]) - t0) // 1_000_000)
+                vis = arrays["visible"][i]
+                if vis.sum() < 10:
+                    continue
+                eligible += 1
+                if not res.hand_landmarks:
+                    continue
+                found += 1
+                pred = np.array([[p.x * spec.width, p.y * spec.height] for p in res.hand_landmarks[0]])
+                true = arrays["joints2d"][i]
+                e = np.linalg.norm(pred[vis] - true[vis], axis=1)
+                diag = np.linalg.norm(true[vis].max(0) - true[vis].min(0))
+                errs.append(np.median(e))
+                rel.append(np.median(e) / max(diag, 1.0))
+        rate = found / eligible if eligible else float("nan")
+        med = float(np.median(errs)) if errs else float("nan")
+        print(f"  {name:<7} {spec.width}x{spec.height}: hand found in {found}/{eligible} frames ({100 * rate:.0f}%), median 2D error {med:.1f} px ({100 * float(np.median(rel)) if rel else float('nan'):.0f}% of the hand's size)")
+
+
+if __name__ == "__main__":
+    main()

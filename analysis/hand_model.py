@@ -92,7 +92,7 @@ def resolve(explicit: str | Path | None = None) -> HandModel:
 
 def _download_official(dest: Path, timeout_s: float) -> bool:
     try:
-        with urllib.request.urlopen(OFFICIAL_URL, timeout=timeout_s) as resp:  # noqa: S310 - fixed https URL
+        with urllib.request.urlopen(OFFICIAL_URL, timeout=timeout_s) as resp:
             data = resp.read()
     except OSError as exc:
         logger.info("official download failed: %s", exc)

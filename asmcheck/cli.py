@@ -100,6 +100,12 @@ def info(
     typer.echo(f"  {'pyk4a':<15} {kinect}" + ("  (extra [kinect]: Azure Kinect capture unavailable)" if kinect == "not installed" else ""))
     for line in _opencv_lines():
         typer.echo(line)
+    from analysis.hand_model import resolve
+
+    try:
+        typer.echo(f"hand model: {resolve().describe()}")
+    except AsmcheckError as exc:
+        typer.echo(f"hand model: none ({exc.message})")
     rig_path = default_rig_path() if rig is None else rig
     the_rig = load_rig(rig_path)
     typer.echo(f"rig: {rig_path}  (world = {the_rig.world_camera})")
@@ -250,7 +256,9 @@ def simulate_calibration_cmd(
     cols_rows = parse_pattern(pattern)
     with _progress_bar("render") as bar:
         task = bar.add_task("render", total=None)
-        result = simulate_calibration(out, cols_rows, square_mm, captures, seed, scale, blurred, the_rig, progress=lambda d, t: bar.update(task, completed=d, total=t))
+        result = simulate_calibration(
+            out, cols_rows, square_mm, captures, seed, scale, blurred, the_rig, progress=lambda d, t: bar.update(task, completed=d, total=t)
+        )
     n_blur = sum(r["blurred"] for r in result.truth["images"])
     typer.echo(f"wrote {len(result.truth['images'])} images to {result.path} ({n_blur} motion-blurred); true rig in {result.path / 'true_rig.json'}")
 

@@ -108,7 +108,7 @@ def test_same_seed_same_truth_other_seed_differs(tmp_path) -> None:
     c = simulate_session(tmp_path / "c", SimOptions(seed=6, scale=0.08, fps=3.0)).path
     files = sorted(p.name for p in (a / "ground_truth").iterdir())
     assert len(files) > 20
-    match, mismatch, errors = filecmp.cmpfiles(a / "ground_truth", b / "ground_truth", files, shallow=False)
+    _match, mismatch, errors = filecmp.cmpfiles(a / "ground_truth", b / "ground_truth", files, shallow=False)
     assert mismatch == [] and errors == []
     _, differ, _ = filecmp.cmpfiles(a / "ground_truth", c / "ground_truth", files, shallow=False)
     assert "truth.json" in differ and "kinect.joints2d.npy" in differ
@@ -169,7 +169,7 @@ def test_rework(sessions) -> None:
     (dev,) = truth["deviations"]
     k = dev["action"]
     runs = _stage_runs(truth)
-    assert runs == [1, 2, 3, 4, 5, 6][:k] + [k + 1, k] + list(range(k + 1, 7))
+    assert runs == [*[1, 2, 3, 4, 5, 6][:k], k + 1, k, *list(range(k + 1, 7))]
     assert [a["kind"] for a in truth["actions"]].count("remove") == 1
     assert any(c["stage"] == k for c in truth["stage_changes"][k + 1 :])
 

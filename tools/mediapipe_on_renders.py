@@ -17,13 +17,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import mediapipe as mp  # noqa: E402
-from mediapipe.tasks.python import BaseOptions  # noqa: E402
-from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode  # noqa: E402
+import mediapipe as mp
+from mediapipe.tasks.python import BaseOptions
+from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode
 
-from analysis.hand_model import resolve  # noqa: E402
-from recorder.session import open_session  # noqa: E402
-from recorder.sim.station import load_truth  # noqa: E402
+from analysis.hand_model import resolve
+from recorder.session import open_session
+from recorder.sim.station import load_truth
 
 
 def main() -> None:
@@ -63,9 +63,11 @@ def main() -> None:
                 diag = np.linalg.norm(true[vis].max(0) - true[vis].min(0))
                 errs.append(np.median(e))
                 rel.append(np.median(e) / max(diag, 1.0))
-        rate = found / eligible if eligible else float("nan")
+        rate = 100 * found / eligible if eligible else float("nan")
         med = float(np.median(errs)) if errs else float("nan")
-        print(f"  {name:<7} {spec.width}x{spec.height}: hand found in {found}/{eligible} frames ({100 * rate:.0f}%), median 2D error {med:.1f} px ({100 * float(np.median(rel)) if rel else float('nan'):.0f}% of the hand's size)")
+        share = 100 * float(np.median(rel)) if rel else float("nan")
+        print(f"  {name:<7} {spec.width}x{spec.height}: hand found in {found}/{eligible} frames ({rate:.0f}%),", end=" ")
+        print(f"median 2D error {med:.1f} px ({share:.0f}% of the hand's size)")
 
 
 if __name__ == "__main__":

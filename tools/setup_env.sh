@@ -14,7 +14,8 @@ PYTHON=${PYTHON:-python3}
 STAMP="$VENV/.asmcheck-setup"
 want=$(cat pyproject.toml constraints.txt tools/setup_env.sh tools/check_env.py | sha256sum | cut -d' ' -f1)
 
-if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x "$VENV/bin/asmcheck" ]; then
+HAND_MODEL="${XDG_CACHE_HOME:-$HOME/.cache}/asmcheck/hand_landmarker.task"
+if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x "$VENV/bin/asmcheck" ] && [ -f "$HAND_MODEL" ]; then
   echo "setup: $VENV is up to date"
   exit 0
 fi
@@ -38,5 +39,7 @@ echo "setup: keeping only opencv-python-headless"
 pip uninstall -q -y opencv-python opencv-contrib-python opencv-contrib-python-headless opencv-python-headless
 pip install -q --no-deps -c constraints.txt opencv-python-headless
 "$VENV/bin/python" tools/check_env.py
+echo "setup: provisioning MediaPipe's hand landmarker model"
+"$VENV/bin/python" -m analysis.hand_model
 echo "$want" > "$STAMP"
 echo "setup: done ($VENV)"

@@ -66,7 +66,7 @@ def _rodrigues(v: np.ndarray) -> np.ndarray:
 
 
 def _board_layer(view: ViewRenderer, board: Board, R: np.ndarray, t: np.ndarray, base_colour: np.ndarray, base_t: np.ndarray, light: float) -> np.ndarray:
-    """Colour ``(H, W, 3)`` with the board drawn over a background layer (plane-ray intersection)."""
+    """BGR uint8 ``(H, W, 3)`` with the board drawn over a background layer (plane-ray intersection)."""
     n = R[:, 2]
     o = view.origin
     d = view.dirs
@@ -85,7 +85,7 @@ def _board_layer(view: ViewRenderer, board: Board, R: np.ndarray, t: np.ndarray,
     black = inside & ((cx + cy) % 2 == 0) & (denom > 0)  # the back of the sheet is blank
     shade = F32(0.25 + 0.75 * light)
     out = base_colour.copy()
-    out[on] = np.where(black[on, None], F32(0.03) * shade, F32(0.85) * shade)
+    out[on] = to_bgr8(np.where(black[on, None], F32(0.03) * shade, F32(0.85) * shade) * np.ones(3, F32))
     return out
 
 
@@ -97,7 +97,9 @@ def _faces(camera: Camera, R: np.ndarray, t: np.ndarray, min_cos: float) -> bool
 
 def _all_inside(camera: Camera, pts_world: np.ndarray, margin: float) -> bool:
     px = project(camera, pts_world)
-    return bool(np.all(np.isfinite(px)) and np.all((px[:, 0] > margin) & (px[:, 0] < camera.width - margin) & (px[:, 1] > margin) & (px[:, 1] < camera.height - margin)))
+    return bool(
+        np.all(np.isfinite(px)) and np.all((px[:, 0] > margin) & (px[:, 0] < camera.width - margin) & (px[:, 1] > margin) & (px[:, 1] < camera.height - margin))
+    )
 
 
 def _outline(board: Board, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -211,10 +213,10 @@ def simulate_calibration(
         view, bg = renderers[name], backgrounds[name]
         light = float(np.clip(-R[:, 2] @ station.lighting.towards_light, 0.2, 1.0))
         colour = _board_layer(view, board, R, t, bg.colour, bg.t, light)
-        img = cv2.resize(to_bgr8(colour), (rig[name].width, rig[name].height), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(colour, (rig[name].width, rig[name].height), interpolation=cv2.INTER_AREA)
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
         if idx in blurred:
-            length = max(3, int(round(14 * scale)) | 1)
+            length = max(3, round(14 * scale) | 1)
             kernel = np.zeros((length, length), np.float32)
             kernel[length // 2, :] = 1.0 / length
             kernel = cv2.warpAffine(kernel, cv2.getRotationMatrix2D((length / 2, length / 2), float(rng.uniform(0, 180)), 1.0), (length, length))

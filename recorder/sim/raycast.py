@@ -180,7 +180,7 @@ class Layer:
     Attributes
     ----------
     colour
-        ``(H, W, 3)`` float32 linear RGB.
+        ``(H, W, 3)`` uint8 display BGR (shaded in linear RGB, gamma-encoded per drawn pixel).
     t
         ``(H, W)`` float32 distance along the unit ray, metres; ``inf`` where nothing was hit.
     obj
@@ -227,8 +227,8 @@ class ViewRenderer:
 
     def empty(self, lighting: Lighting) -> Layer:
         h, w = self.camera.height, self.camera.width
-        colour = np.empty((h, w, 3), F32)
-        colour[:] = lighting.background
+        colour = np.empty((h, w, 3), np.uint8)
+        colour[:] = to_bgr8(np.asarray(lighting.background, F32))
         return Layer(colour, np.full((h, w), INF, F32), np.zeros((h, w), np.int16))
 
     def screen_boxes(self, prims: Sequence[Primitive]) -> list[tuple[int, int, int, int] | None]:
@@ -271,7 +271,7 @@ class ViewRenderer:
             cur[win] = t[flat]
             layer.obj[y0:y1, x0:x1][win] = prim.material.obj_id
             hit = self.origin.astype(F32) + dirs[flat] * t[flat, None]
-            layer.colour[y0:y1, x0:x1][win] = shade(prim.material, nrm[flat], dirs[flat], hit, lighting)
+            layer.colour[y0:y1, x0:x1][win] = to_bgr8(shade(prim.material, nrm[flat], dirs[flat], hit, lighting))
 
 
 def shade(material: Material, normals: np.ndarray, dirs: np.ndarray, hits: np.ndarray, lighting: Lighting) -> np.ndarray:
@@ -299,6 +299,6 @@ _GAMMA_LUT = (np.power(np.linspace(0, 1, 4096), 1 / 2.2) * 255 + 0.5).astype(np.
 
 
 def to_bgr8(colour: np.ndarray) -> np.ndarray:
-    """Linear RGB float ``(H, W, 3)`` to display BGR uint8 (gamma 2.2, via a lookup table)."""
+    """Linear RGB float ``(..., 3)`` to display BGR uint8 (gamma 2.2, via a lookup table)."""
     idx = (np.clip(colour[..., ::-1], 0, 1) * 4095).astype(np.uint16)
     return _GAMMA_LUT[idx]

@@ -25,7 +25,7 @@ from recorder.rig import Rig, default_rig, project, scaled_rig
 from recorder.session import SessionWriter, StreamSpec, ensure_new_session_dir
 from recorder.sim.hand import hand_primitives
 from recorder.sim.motion import DEVIATIONS, OperatorStyle, Timeline, build_timeline, stage_of
-from recorder.sim.raycast import F32, Layer, ViewRenderer, to_bgr8
+from recorder.sim.raycast import F32, Layer, ViewRenderer
 from recorder.sim.scene import PART_ID0, Station
 
 logger = logging.getLogger(__name__)
@@ -164,6 +164,12 @@ def sensor_depth(view: ViewRenderer, layer: Layer, noise: np.ndarray, rng: np.ra
     return np.where(valid, np.clip(np.rint(out), 1, 65535), 0).astype(np.uint16)
 
 
+def _noise_pair(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor noise N(0, sigma) in grey levels as two uint8 images to add and subtract (saturating)."""
+    noise = np.rint(rng.normal(0.0, sigma, shape)).astype(np.int16)
+    return np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8)
+
+
 def _capture_times(n: int, fps: float, start_ns: int, phase_ns: int, jitter_ns: float, rng: np.random.Generator) -> np.ndarray:
     t = start_ns + phase_ns + np.arange(n) * (NS / fps) + rng.normal(0.0, jitter_ns, n)
     t = np.rint(t).astype(np.int64)
@@ -250,7 +256,7 @@ def simulate_session(
         if cam.kind == "rgbd":
             streams.append(StreamSpec(f"{cam.name}_depth", "depth", cam.name, cam.width, cam.height, options.fps))
     noise_rng = np.random.default_rng([options.seed, 5])
-    banks = {cam.name: [noise_rng.standard_normal((cam.height, cam.width, 3), dtype=F32) * F32(0.008) for _ in range(4)] for cam in colour_cams}
+    banks = {cam.name: [_noise_pair(noise_rng, (cam.height, cam.width, 3), 2.0) for _ in range(4)] for cam in colour_cams}
     depth_banks = {cam.name: [noise_rng.standard_normal((cam.height, cam.width), dtype=F32) for _ in range(4)] for cam in colour_cams if cam.kind == "rgbd"}
     blur = 0.5 + 0.4 * options.scale
 
@@ -266,10 +272,11 @@ def simulate_session(
         for done, (t_ns, name, i) in enumerate(order):
             t_s = (t_ns - start_ns) / NS
             view = renderer.render(name, t_s)
-            colour = cv2.GaussianBlur(view.layer.colour, (0, 0), blur) + banks[name][(i * 7 + done) % 4]
+            up, down = banks[name][(i * 7 + done) % 4]
+            image = cv2.subtract(cv2.add(cv2.GaussianBlur(view.layer.colour, (0, 0), blur), up), down)
             cam = rig[name]
             device = round((t_ns - start_ns) * (1 + drift)) + device_offset_ns if cam.kind == "rgbd" else None
-            writer.write(name, to_bgr8(colour), t_ns, device)
+            writer.write(name, image, t_ns, device)
             if cam.kind == "rgbd":
                 depth = sensor_depth(renderer.views[name], view.layer, depth_banks[name][(i * 5 + 1) % 4], noise_rng, options.scale)
                 writer.write(f"{name}_depth", depth, t_ns, device)

@@ -248,7 +248,10 @@ def simulate_calibration_cmd(
     blurred: Annotated[float, typer.Option(help="Fraction of images given motion blur (for testing curation).")] = 0.1,
     rig: RigOpt = None,
 ) -> None:
-    """Render chessboard captures for `asmcheck calibrate`: OUT/intrinsics/<camera>/, OUT/extrinsics/<camera>/, OUT/true_rig.json."""
+    """Render chessboard captures for `asmcheck calibrate`.
+
+    Writes OUT/<camera>/intr_*.png (per camera), OUT/<camera>/sync_NNN.png (synchronised) and OUT/true_rig.json.
+    """
     from recorder.rig import load_rig
     from recorder.sim.calibration import parse_pattern, simulate_calibration
 
@@ -261,6 +264,144 @@ def simulate_calibration_cmd(
         )
     n_blur = sum(r["blurred"] for r in result.truth["images"])
     typer.echo(f"wrote {len(result.truth['images'])} images to {result.path} ({n_blur} motion-blurred); true rig in {result.path / 'true_rig.json'}")
+
+
+class _DefaultsToRun(TyperGroup):
+    """``asmcheck calibrate DIR ...`` means ``asmcheck calibrate run DIR ...``."""
+
+    def parse_args(self, ctx, args: list[str]) -> list[str]:
+        if args and args[0] not in self.commands and args[0] not in ("--help", "-h"):
+            args = ["run", *args]
+        return super().parse_args(ctx, args)
+
+
+calibrate_app = typer.Typer(
+    cls=_DefaultsToRun,
+    help="Calibrate the rig from chessboard images (`asmcheck calibrate DIR ...`), or import / export other rig formats.",
+    no_args_is_help=True,
+)
+app.add_typer(calibrate_app, name="calibrate")
+
+UnitOpt = Annotated[
+    float | None, typer.Option("--unit-m", help="Metres per translation unit in the other file (default: 0.001 for anipose, 1 otherwise).", show_default=False)
+]
+WorldOpt = Annotated[str | None, typer.Option("--world", help="Camera whose frame is the world frame (default: the first).", show_default=False)]
+
+
+def _refuse_overwrite(path: Path, force: bool) -> None:
+    if path.exists() and not force:
+        raise AsmcheckError(path, "already exists; pass --force to replace it (nothing was overwritten)")
+
+
+@calibrate_app.command("run")
+def calibrate_run(
+    folder: Annotated[
+        Path,
+        typer.Argument(
+            help="DIR with one subfolder per camera (its name is the camera name); equal file names across subfolders are one synchronised capture.",
+            show_default=False,
+        ),
+    ],
+    pattern: Annotated[str, typer.Option(help="Inner corners of the board, COLSxROWS.")] = "9x6",
+    square_mm: Annotated[float, typer.Option(help="Edge of one square, mm.")] = 25.0,
+    out: Annotated[Path | None, typer.Option(help="Rig JSON to write (default: calib_data/<DIR name>.json in the package).", show_default=False)] = None,
+    intrinsics_only: Annotated[bool, typer.Option(help="Calibrate each camera's intrinsics only (writes an intrinsics file, not a rig).")] = False,
+    world: WorldOpt = None,
+    model: Annotated[str, typer.Option(help="Distortion model: standard (k1 k2 p1 p2 k3) or rational (8 coefficients).")] = "standard",
+    initial: Annotated[
+        Path | None, typer.Option(help="Start intrinsics from this rig or intrinsics file (e.g. the Kinect's factory calibration).", show_default=False)
+    ] = None,
+    min_images: Annotated[int, typer.Option(help="Never drop a camera below this many images.")] = 8,
+    blur_ratio: Annotated[float, typer.Option(help="Reject a board whose Laplacian variance is below this share of the camera's median.")] = 0.35,
+    outlier_px: Annotated[float, typer.Option(help="Drop images whose reprojection RMS exceeds max(this, 3 x median).")] = 1.0,
+    force: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+) -> None:
+    """Calibrate intrinsics and extrinsics from chessboard images; print and write a quality report."""
+    import json
+
+    import calib_data
+    from analysis.calibration import CalibSettings, calibrate_rig, intrinsics_to_dict, load_initial_intrinsics, report_lines
+    from recorder.rig import save_rig
+    from recorder.sim.calibration import parse_pattern
+
+    settings = CalibSettings(parse_pattern(pattern), square_mm, model, min_images, blur_ratio, outlier_px, world, intrinsics_only=intrinsics_only)
+    target = out if out is not None else Path(calib_data.__file__).with_name(f"{folder.name}{'_intrinsics' if intrinsics_only else ''}.json")
+    report_path = target.with_name(f"{target.stem}.calibration_report.json")
+    _refuse_overwrite(target, force)
+    start = load_initial_intrinsics(initial) if initial is not None else None
+    with _progress_bar("detect") as bar:
+        task = bar.add_task("detect", total=None)
+        result = calibrate_rig(folder, settings, start, progress=lambda d, t: bar.update(task, completed=d, total=t))
+    for line in report_lines(result.report):
+        typer.echo(line)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if result.rig is None:
+        target.write_text(json.dumps(intrinsics_to_dict(result.cameras), indent=2) + "\n", encoding="utf-8")
+    else:
+        summary = {k: result.report[k] for k in ("pattern", "square_mm", "model", "extrinsics", "board", "warnings")}
+        summary["rms_px"] = {c: v["rms_px"] for c, v in result.report["cameras"].items()}
+        from dataclasses import replace
+
+        save_rig(replace(result.rig, metadata={"calibration_report": summary}), target)
+    report_path.write_text(json.dumps(result.report, indent=2) + "\n", encoding="utf-8")
+    typer.echo(f"wrote {target} and {report_path}")
+
+
+@calibrate_app.command("import")
+def calibrate_import(
+    source: Annotated[Path, typer.Argument(help="The other file (or, for dat, the folder of .dat files).", show_default=False)],
+    fmt: Annotated[str, typer.Option("--format", help="anipose (aniposelib TOML) | opencv (YAML) | dat (the reference rig's text files)")],
+    out: Annotated[Path, typer.Option(help="Rig JSON to write.")],
+    unit_m: UnitOpt = None,
+    size: Annotated[
+        str | None, typer.Option(help="Image size WxH where the format does not store it (dat, OpenCV's stereo layout).", show_default=False)
+    ] = None,
+    world: WorldOpt = None,
+    force: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+) -> None:
+    """Import a rig from another calibration format into asmcheck's rig JSON."""
+    from recorder.rig import save_rig
+    from recorder.rig_formats import parse_size, rig_from_anipose, rig_from_dat, rig_from_opencv_yaml
+
+    _refuse_overwrite(out, force)
+    wh = parse_size(size) if size else None
+    if fmt == "anipose":
+        rig = rig_from_anipose(source, 0.001 if unit_m is None else unit_m, world)
+    elif fmt == "opencv":
+        rig = rig_from_opencv_yaml(source, 1.0 if unit_m is None else unit_m, world, size=wh)
+    elif fmt == "dat":
+        if wh is None:
+            raise AsmcheckError(source, "the .dat format stores no image size: give --size WxH")
+        if unit_m is None:
+            raise AsmcheckError(source, "the .dat translations are in the calibration board's units: give --unit-m (metres per unit)")
+        rig = rig_from_dat(source, wh, unit_m, world)
+    else:
+        raise AsmcheckError(None, f"--format {fmt!r}: expected anipose, opencv or dat")
+    save_rig(rig, out)
+    typer.echo(f"wrote {out}: {', '.join(rig.names)} (world = {rig.world_camera})")
+
+
+@calibrate_app.command("export")
+def calibrate_export(
+    rig_path: Annotated[Path, typer.Argument(help="asmcheck rig JSON.", show_default=False)],
+    fmt: Annotated[str, typer.Option("--format", help="anipose (aniposelib TOML) | opencv (YAML)")],
+    out: Annotated[Path, typer.Option(help="File to write.")],
+    unit_m: UnitOpt = None,
+    force: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+) -> None:
+    """Export an asmcheck rig to another calibration format."""
+    from recorder.rig import load_rig
+    from recorder.rig_formats import rig_to_anipose, write_opencv_yaml
+
+    _refuse_overwrite(out, force)
+    rig = load_rig(rig_path)
+    if fmt == "anipose":
+        out.write_text(rig_to_anipose(rig, 0.001 if unit_m is None else unit_m), encoding="utf-8")
+    elif fmt == "opencv":
+        write_opencv_yaml(rig, out, 1.0 if unit_m is None else unit_m)
+    else:
+        raise AsmcheckError(None, f"--format {fmt!r}: expected anipose or opencv")
+    typer.echo(f"wrote {out}")
 
 
 def main() -> None:

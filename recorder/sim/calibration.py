@@ -1,13 +1,14 @@
 """Simulated chessboard captures for ``asmcheck calibrate``, with the true rig beside them.
 
-Layout written::
+Layout written (what ``asmcheck calibrate OUT`` reads: one folder per camera, and files with the
+same name in several folders are one synchronised capture)::
 
-    OUT/true_rig.json              the rig the images were rendered with
-    OUT/intrinsics/<camera>/NNN.png   the board filling different parts of one camera's view
-    OUT/extrinsics/<camera>/NNN.png   synchronised captures: the same NNN is the same board pose in every camera;
-                                   the board faces the Kinect and one webcam, alternately left and right (no
-                                   pose faces all three well: the webcams look at the table from ~25 degrees)
-    OUT/truth.json                 pattern, square size, board poses, which images were motion-blurred
+    OUT/<camera>/intr_<camera>_NNN.png  the board filling different parts of one camera's view
+    OUT/<camera>/sync_NNN.png           synchronised captures: the same NNN is the same board pose in every
+                                        camera; the board faces the Kinect and one webcam, alternately left and
+                                        right (no pose faces all three well: the webcams see the table from ~25 deg)
+    OUT/true_rig.json                   the rig the images were rendered with (not a camera folder: a file)
+    OUT/truth.json                      pattern, square size, board poses, true corners, which images are blurred
 
 The board frame follows OpenCV's object points: inner corner (i, j) sits at (i * square, j * square, 0),
 z is the board normal (pointing away from the printed side).
@@ -223,16 +224,17 @@ def simulate_calibration(
             img = cv2.filter2D(img, -1, kernel / max(kernel.sum(), 1e-6))
         noise = rng.normal(0, 2.0, img.shape)
         img = np.clip(img + noise, 0, 255).astype(np.uint8)
-        folder = out / kind / name
+        folder = out / name
         folder.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(folder / f"{k:03d}.png"), img)
+        file = f"{name}/intr_{name}_{k:03d}.png" if kind == "intrinsics" else f"{name}/sync_{k:03d}.png"
+        cv2.imwrite(str(out / file), img)
         corners = project(rig[name], board.object_points() @ R.T + t)
         records.append(
             {
                 "set": kind,
                 "camera": name,
                 "index": k,
-                "file": f"{kind}/{name}/{k:03d}.png",
+                "file": file,
                 "blurred": idx in blurred,
                 "planned_visible": kind == "intrinsics" or name in planned_views[k],
                 "R": R.tolist(),

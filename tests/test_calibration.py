@@ -1,0 +1,200 @@
+"""Chessboard calibration: real OpenCV stereo images, simulator renders, orientation, curation, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import REPO, SHARED_DATA
+
+from analysis.calibration import CalibSettings, Detection, calibrate_intrinsics, calibrate_rig, canonical_orientation, detect_corners
+from recorder.errors import CalibrationError
+from recorder.rig import default_rig, load_rig
+from recorder.rig_formats import rig_from_anipose, rig_from_dat, rig_from_opencv_yaml, rig_to_anipose, write_opencv_yaml
+
+STEREO = SHARED_DATA / "calibration" / "opencv_stereo"
+needs_stereo = pytest.mark.skipif(not STEREO.is_dir(), reason=f"real chessboard images not found at {STEREO}")
+SETTINGS = CalibSettings(pattern=(9, 6), square_mm=25.0)
+
+
+def _stereo_dir(tmp_path: Path) -> Path:
+    """OpenCV's left/right set arranged as DIR/left/NN.jpg and DIR/right/NN.jpg."""
+    root = tmp_path / "stereo"
+    for side in ("left", "right"):
+        (root / side).mkdir(parents=True)
+        for f in sorted(STEREO.glob(f"{side}*.jpg")):
+            shutil.copy(f, root / side / f.name.removeprefix(side))
+    return root
+
+
+def _opencv_fx(name: str) -> tuple[float, float]:
+    fs = cv2.FileStorage(str(STEREO / "intrinsics.yml"), cv2.FILE_STORAGE_READ)
+    K = fs.getNode(name).mat()
+    fs.release()
+    return float(K[0, 0]), float(K[1, 1])
+
+
+@needs_stereo
+def test_real_stereo_set(tmp_path: Path) -> None:
+    result = calibrate_rig(_stereo_dir(tmp_path), SETTINGS)
+    cams = result.report["cameras"]
+    for cam, ref in (("left", "M1"), ("right", "M2")):
+        assert cams[cam]["rms_px"] < 0.5
+        fx, fy = _opencv_fx(ref)
+        assert abs(cams[cam]["fx"] / fx - 1) < 0.01 and abs(cams[cam]["fy"] / fy - 1) < 0.01
+    assert result.report["extrinsics"]["right"]["stereo_rms_px"] < 0.6
+    assert abs(result.report["board"]["edge_mean_error_mm"]) < 0.5
+    assert result.rig.world_camera == "left" and result.rig.names == ("left", "right")
+
+
+@needs_stereo
+def test_orientation_is_canonical_under_a_180_degree_turn() -> None:
+    gray = cv2.imread(str(STEREO / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
+    turned = cv2.rotate(gray, cv2.ROTATE_180)
+    h, w = gray.shape
+    raw_a, _ = detect_corners(gray, (9, 6))
+    raw_b, _ = detect_corners(turned, (9, 6))
+    a, _ = canonical_orientation(gray, raw_a, (9, 6))
+    b, _ = canonical_orientation(turned, raw_b, (9, 6))
+    b_back = np.column_stack([w - 1 - b[:, 0], h - 1 - b[:, 1]])
+    assert np.abs(a - b_back).max() < 0.5  # the same physical corner gets the same index
+    # a detection that starts from the board's other end is put back in order
+    again, flipped = canonical_orientation(gray, raw_a[::-1].copy(), (9, 6))
+    assert flipped and np.abs(again - a).max() == 0
+
+
+@needs_stereo
+def test_curation_rejects_blurred_and_misdetected(tmp_path: Path) -> None:
+    root = _stereo_dir(tmp_path)
+    left = root / "left"
+    shutil.rmtree(root / "right")
+    sharp = cv2.imread(str(left / "03.jpg"), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(left / "03blur.png"), cv2.GaussianBlur(sharp, (0, 0), 2.2))
+    result = calibrate_rig(root, CalibSettings(pattern=(9, 6), square_mm=25.0, intrinsics_only=True))
+    rejected = {r["file"]: r["reason"] for r in result.report["cameras"]["left"]["rejected"]}
+    assert rejected["03blur.png"].startswith("blurred")
+    dets = [d for d in result.detections["left"] if d.usable]
+    rng = np.random.default_rng(0)
+    bad = dets[4]
+    bad.corners = bad.corners + rng.normal(0, 4.0, bad.corners.shape)  # a wrong detection
+    out = calibrate_intrinsics(dets, (640, 480), SETTINGS)
+    assert bad.rejected.startswith("reprojection outlier")
+    assert out.rms_px < 0.5 and sum(d.usable for d in dets) == len(dets) - 1
+
+
+def test_curation_keeps_min_images() -> None:
+    obj = SETTINGS.object_points()
+    cam = default_rig()["left"]
+    rng = np.random.default_rng(1)
+    dets = []
+    for i in range(9):
+        rvec = rng.normal(0, 0.3, 3)
+        tvec = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.05, 0.05), rng.uniform(0.5, 0.8)])
+        px, _ = cv2.projectPoints(obj, rvec, tvec, cam.K, cam.dist)
+        dets.append(Detection("left", Path(f"{i}.png"), str(i), px.reshape(-1, 2) + rng.normal(0, 2.0 if i < 3 else 0.05, (54, 2))))
+    calibrate_intrinsics(dets, cam.image_size, CalibSettings(pattern=(9, 6), square_mm=25.0, min_images=8))
+    assert sum(d.usable for d in dets) == 8
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory) -> Path:
+    from recorder.sim.calibration import simulate_calibration
+
+    out = tmp_path_factory.mktemp("cal") / "sim"
+    simulate_calibration(out, (9, 6), 25.0, captures=14, seed=3, scale=0.5, blurred_fraction=0.1)
+    return out
+
+
+def test_simulated_rig_is_recovered(simulated: Path) -> None:
+    result = calibrate_rig(simulated, SETTINGS)
+    true = load_rig(simulated / "true_rig.json")
+    truth = json.loads((simulated / "truth.json").read_text())
+    blurred = {r["file"].split("/")[1] for r in truth["images"] if r["blurred"]}
+    for cam in result.rig:
+        t = true[cam.name]
+        assert abs(cam.K[0, 0] / t.K[0, 0] - 1) < 0.005 and abs(cam.K[1, 1] / t.K[1, 1] - 1) < 0.005
+        angle = np.degrees(np.arccos(np.clip((np.trace(cam.R @ t.R.T) - 1) / 2, -1, 1)))
+        assert angle < 0.2, (cam.name, angle)
+        assert np.linalg.norm(cam.t - t.t) < 0.004, (cam.name, cam.t - t.t)  # half-scale renders; full scale: see README
+        rejected = result.report["cameras"][cam.name]["rejected"]
+        for r in rejected:
+            if r["reason"].startswith("blurred"):
+                assert r["file"] in blurred
+    assert result.report["board"]["edge_mean_error_mm"] < 0.3
+
+
+def _write_images(folder: Path, images: list[np.ndarray]) -> None:
+    folder.mkdir(parents=True)
+    for i, img in enumerate(images):
+        cv2.imwrite(str(folder / f"{i:02d}.png"), img)
+
+
+def test_bad_inputs(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    noise = [rng.integers(0, 255, (120, 160), dtype=np.uint8) for _ in range(3)]
+    _write_images(tmp_path / "noise" / "cam", noise)
+    with pytest.raises(CalibrationError, match="no 9x6 chessboard found in any of 3 images"):
+        calibrate_rig(tmp_path / "noise", SETTINGS)
+    with pytest.raises(CalibrationError, match="no camera subfolders with images"):
+        calibrate_rig(tmp_path / "noise" / "cam", SETTINGS)
+    with pytest.raises(CalibrationError, match="calibration image folder not found"):
+        calibrate_rig(tmp_path / "nowhere", SETTINGS)
+    mixed = tmp_path / "mixed" / "cam"
+    _write_images(mixed, [noise[0], cv2.resize(noise[1], (80, 60))])
+    with pytest.raises(CalibrationError, match="image size 80x60 differs from the camera's other images"):
+        calibrate_rig(tmp_path / "mixed", SETTINGS)
+
+
+@needs_stereo
+def test_too_few_images_and_wrong_pattern(tmp_path: Path) -> None:
+    root = _stereo_dir(tmp_path)
+    for f in sorted((root / "left").iterdir())[4:]:
+        f.unlink()
+    with pytest.raises(CalibrationError, match="camera 'left': only 4 usable images"):
+        calibrate_rig(root, SETTINGS)
+    with pytest.raises(CalibrationError, match="no 10x7 chessboard found"):
+        calibrate_rig(root, CalibSettings(pattern=(10, 7), square_mm=25.0))
+
+
+def test_cli_errors_exit_2(tmp_path: Path) -> None:
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "asmcheck", "calibrate", *args], capture_output=True, text=True, cwd=REPO, timeout=120)
+
+    r = run(str(tmp_path / "nowhere"), "--out", str(tmp_path / "rig.json"))
+    assert r.returncode == 2 and "calibration image folder not found" in r.stderr and "Traceback" not in r.stderr
+    r = run(str(tmp_path), "--pattern", "nine")
+    assert r.returncode == 2 and "--pattern 'nine'" in r.stderr
+    existing = tmp_path / "rig.json"
+    existing.write_text("{}")
+    r = run(str(tmp_path), "--out", str(existing))
+    assert r.returncode == 2 and "already exists" in r.stderr and existing.read_text() == "{}"
+
+
+def test_formats_round_trip(tmp_path: Path) -> None:
+    rig = default_rig()
+    (tmp_path / "a.toml").write_text(rig_to_anipose(rig))
+    write_opencv_yaml(rig, tmp_path / "a.yml")
+    for back in (rig_from_anipose(tmp_path / "a.toml"), rig_from_opencv_yaml(tmp_path / "a.yml")):
+        assert back.names == rig.names and back.world_camera == rig.world_camera
+        for a, b in zip(rig, back):
+            np.testing.assert_allclose(a.K, b.K, atol=1e-9)
+            np.testing.assert_allclose(a.R, b.R, atol=1e-9)
+            np.testing.assert_allclose(a.t, b.t, atol=1e-9)
+            assert a.image_size == b.image_size
+
+
+HANDS = SHARED_DATA / "hands" / "stereo_clip" / "camera_parameters"
+
+
+@pytest.mark.skipif(not HANDS.is_dir(), reason=f"reference rig files not found at {HANDS}")
+def test_reference_dat_import() -> None:
+    rig = rig_from_dat(HANDS, (720, 720), unit_m=1.0)
+    assert rig.names == ("c0", "c1") and rig.world_camera == "c0"
+    assert 900 < rig["c1"].K[0, 0] < 950 and rig["c1"].dist.shape == (5,)
+    np.testing.assert_allclose(rig["c0"].R, np.eye(3), atol=1e-12)

@@ -495,13 +495,48 @@ class CalibrationResult:
     cameras: tuple[Camera, ...] = ()
 
 
+def session_to_capture_dir(session_path: Path, out: Path, max_captures: int = 60) -> Path:
+    """Lay out a SESSION recorded in calibration mode as DIR/<camera>/NNNNNN.png captures.
+
+    Frame sets come from the sync step's matching (nearest host timestamp); up to
+    ``max_captures`` complete sets, evenly spaced over the session, are written as PNG.
+    """
+    from analysis.sync import match_frame_sets
+    from recorder.session import open_session
+
+    session = open_session(session_path)
+    colour = [n for n, info in session.streams.items() if info.spec.kind == "colour"]
+    sets = match_frame_sets({n: session.timestamps(n).host_time_ns for n in colour}, {n: session.streams[n].spec.fps for n in colour})
+    complete = np.flatnonzero(sets.complete)
+    if complete.size == 0:
+        raise CalibrationError(session_path, "no frame set holds a frame of every colour stream")
+    chosen = complete[np.unique(np.linspace(0, complete.size - 1, min(max_captures, complete.size)).round().astype(int))]
+    for name in colour:
+        folder = out / session.streams[name].spec.camera
+        folder.mkdir(parents=True, exist_ok=True)
+        wanted = {int(sets.frame_index[name][k]): k for k in chosen}
+        for i, frame in enumerate(session.frames(name, 0, max(wanted) + 1)):
+            if i in wanted:
+                cv2.imwrite(str(folder / f"{wanted[i]:06d}.png"), frame)
+    return out
+
+
 def calibrate_rig(
     folder: str | Path,
     settings: CalibSettings,
     initial: Rig | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> CalibrationResult:
-    """Calibrate every camera found in ``folder`` (see the module docstring)."""
+    """Calibrate every camera found in ``folder`` (see the module docstring); ``folder`` may also be
+    a SESSION recorded in calibration mode (its frame sets are the synchronised captures)."""
+    folder = Path(folder)
+    if (folder / "session.json").is_file():
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="asmcheck-calib-") as tmp:
+            result = calibrate_rig(session_to_capture_dir(folder, Path(tmp)), settings, initial, progress)
+        result.rig = None if result.rig is None else Rig(result.rig.cameras, result.rig.world_camera, source=f"asmcheck calibrate {folder.name} (session)")
+        return result
     images = find_images(Path(folder))
     world = settings.world or next(iter(images))
     if world not in images:

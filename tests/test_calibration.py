@@ -198,3 +198,33 @@ def test_reference_dat_import() -> None:
     assert rig.names == ("c0", "c1") and rig.world_camera == "c0"
     assert 900 < rig["c1"].K[0, 0] < 950 and rig["c1"].dist.shape == (5,)
     np.testing.assert_allclose(rig["c0"].R, np.eye(3), atol=1e-12)
+    # the file also states cam0 -> cam1 directly, below a comment: our re-basing must agree with it
+    text = (HANDS / "rot_trans_c1.dat").read_text().split("#below", 1)[1]
+    nums = [float(v) for v in text.split(":", 1)[1].replace("T:", " ").split()]
+    np.testing.assert_allclose(rig["c1"].R, np.array(nums[:9]).reshape(3, 3), atol=2e-6)
+    np.testing.assert_allclose(rig["c1"].t, nums[9:12], atol=2e-5)
+
+
+def test_session_in_calibration_mode(simulated: Path, tmp_path: Path) -> None:
+    """A SESSION whose cameras see the board in turn, then together, calibrates like the folder."""
+    from recorder.config import load_procedure
+    from recorder.session import SessionWriter, StreamSpec
+
+    rig = load_rig(simulated / "true_rig.json")
+    streams = [StreamSpec(c.name, "colour", c.name, c.width, c.height, 30.0, quality=2) for c in rig]
+    blank = {c.name: np.full((c.height, c.width, 3), 128, np.uint8) for c in rig}
+    frames = []
+    for cam in rig:
+        for f in sorted((simulated / cam.name).glob("intr_*.png")):
+            frames.append({c.name: (cv2.imread(str(f)) if c.name == cam.name else blank[c.name]) for c in rig})
+    for f in sorted((simulated / "kinect").glob("sync_*.png")):
+        frames.append({c.name: cv2.imread(str(simulated / c.name / f.name)) for c in rig})
+    with SessionWriter.create(tmp_path / "s", rig, load_procedure(), streams, mode="calibration") as w:
+        for i, views in enumerate(frames):
+            for name, img in views.items():
+                w.write(name, img, 10**9 + i * 33_333_333)
+    result = calibrate_rig(tmp_path / "s", SETTINGS)
+    assert result.rig.names == ("kinect", "left", "right")
+    for cam in result.rig:
+        assert abs(cam.K[0, 0] / rig[cam.name].K[0, 0] - 1) < 0.01
+        assert np.linalg.norm(cam.t - rig[cam.name].t) < 0.01

@@ -634,7 +634,6 @@ def load_initial_intrinsics(path: str | Path) -> Rig:
     return load_rig(path)
 
 
-
 def report_lines(report: dict[str, Any]) -> list[str]:
     """The report as a terminal table."""
     cols, rows = report["pattern"]

@@ -28,12 +28,15 @@ class StepContext:
         ``SESSION/analysis``.
     progress
         Callback ``(done, total)``; the CLI draws it as a progress bar.
+    hand_model
+        Explicit MediaPipe model bundle (``--hand-model``), else it is looked up.
     """
 
     session: Session
     procedure: Procedure
     analysis_dir: Path
     progress: Callable[[int, int], None] = _no_progress
+    hand_model: Path | None = None
     _staged: dict[str, Path] = field(default_factory=dict)
 
     def output(self, name: str) -> Path:
@@ -42,6 +45,13 @@ class StepContext:
         tmp = self.analysis_dir / f".{name}.incomplete"
         self._staged[name] = tmp
         return tmp
+
+    def save_npz(self, name: str, **arrays: object) -> None:
+        """Write arrays as ``analysis/<name>`` (an ``.npz``), staged like :meth:`output`."""
+        import numpy as np
+
+        with self.output(name).open("wb") as fh:
+            np.savez(fh, **arrays)
 
     def commit(self) -> list[Path]:
         """Move every staged output into place; returns the final paths."""

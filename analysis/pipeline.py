@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from analysis import sync
+from analysis import depth, keypoints2d, keypoints3d, sync
 from analysis.context import StepContext
 from recorder.config import Procedure, load_procedure
 from recorder.errors import ConfigError
@@ -63,6 +63,18 @@ def _sync_inputs(session: Session) -> list[Path]:
     return [session.path / "session.json"] + [session.path / info.timestamps_file for info in session.streams.values()]
 
 
+def _analysis(*names: str) -> Callable[[Session], list[Path]]:
+    return lambda session: [session.path / "calibration.json", *(session.analysis_dir / n for n in names)]
+
+
+def _colour_streams(session: Session) -> list[Path]:
+    return [p for info in session.streams.values() if info.spec.kind == "colour" for p in session.stream_files(info.name)]
+
+
+def _depth_streams(session: Session) -> list[Path]:
+    return [p for info in session.streams.values() if info.spec.kind == "depth" for p in session.stream_files(info.name)]
+
+
 STEPS: tuple[Step, ...] = (
     Step(
         name="sync",
@@ -71,6 +83,38 @@ STEPS: tuple[Step, ...] = (
         inputs=_sync_inputs,
         settings=lambda proc: asdict(proc.settings.sync),
         run=sync.run,
+    ),
+    Step(
+        name="keypoints2d",
+        help="MediaPipe hand landmarks in every view (views in parallel processes)",
+        outputs=(keypoints2d.OUTPUT,),
+        inputs=lambda s: [*_analysis(sync.OUTPUT)(s), *_colour_streams(s)],
+        settings=lambda proc: asdict(proc.settings.keypoints),
+        run=lambda ctx: keypoints2d.run(ctx, ctx.hand_model),
+    ),
+    Step(
+        name="depth",
+        help="Kinect depth at each Kinect keypoint (median of valid pixels nearby)",
+        outputs=(depth.OUTPUT,),
+        inputs=lambda s: [*_analysis(sync.OUTPUT, keypoints2d.OUTPUT)(s), *_depth_streams(s)],
+        settings=lambda proc: asdict(proc.settings.depth),
+        run=depth.run,
+    ),
+    Step(
+        name="keypoints3d",
+        help="DLT + Levenberg-Marquardt fusion of all views and depth, batched",
+        outputs=(keypoints3d.RAW,),
+        inputs=_analysis(keypoints2d.OUTPUT, depth.OUTPUT),
+        settings=lambda proc: {**asdict(proc.settings.fusion), **asdict(proc.settings.depth)},
+        run=keypoints3d.run_fusion,
+    ),
+    Step(
+        name="smooth",
+        help="temporal smoothing of the 3D keypoints; long gaps stay NaN",
+        outputs=(keypoints3d.OUTPUT,),
+        inputs=_analysis(keypoints3d.RAW),
+        settings=lambda proc: asdict(proc.settings.smoothing),
+        run=keypoints3d.run_smoothing,
     ),
 )
 
@@ -172,6 +216,7 @@ def run_pipeline(
     procedure_path: str | Path | None = None,
     overrides: Sequence[str] = (),
     reporter: Reporter | None = None,
+    hand_model: str | Path | None = None,
 ) -> list[StepOutcome]:
     """Run the analysis steps of one session in order.
 
@@ -219,7 +264,13 @@ def run_pipeline(
             outcomes.append(outcome)
             continue
         reporter.step_started(step, reason)
-        ctx = StepContext(session, procedure, session.analysis_dir, progress=lambda d, t, s=step: reporter.step_progress(s, d, t))
+        ctx = StepContext(
+            session,
+            procedure,
+            session.analysis_dir,
+            progress=lambda d, t, s=step: reporter.step_progress(s, d, t),
+            hand_model=None if hand_model is None else Path(hand_model),
+        )
         t0 = time.perf_counter()
         try:
             lines = step.run(ctx)

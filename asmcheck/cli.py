@@ -169,14 +169,18 @@ def analyze(
     force: Annotated[bool, typer.Option("--force", help="Rerun every step, even if up to date.")] = False,
     procedure: ProcedureOpt = None,
     settings: SetOpt = None,
+    hand_model: Annotated[
+        Path | None, typer.Option(help="MediaPipe hand_landmarker.task (default: $ASMCHECK_HAND_MODEL or the user cache).", show_default=False)
+    ] = None,
 ) -> None:
     """Analyse a SESSION: run each step whose outputs are missing or out of date, writing SESSION/analysis/.
 
-    Steps, in order: sync (frame sets across streams by nearest host timestamp).
+    Steps, in order: sync (frame sets by nearest host timestamp), keypoints2d (MediaPipe in every view), depth (Kinect depth at the
+    keypoints), keypoints3d (DLT + Levenberg-Marquardt fusion with depth), smooth (temporal filter).
     """
     from analysis.pipeline import run_pipeline
 
-    run_pipeline(session, from_step=from_step, force=force, procedure_path=procedure, overrides=settings or (), reporter=_RichReporter())
+    run_pipeline(session, from_step=from_step, force=force, procedure_path=procedure, overrides=settings or (), reporter=_RichReporter(), hand_model=hand_model)
 
 
 class _DefaultsToSession(TyperGroup):

@@ -56,17 +56,28 @@ class KeypointSettings:
 
 
 @dataclass(frozen=True)
+class DepthSettings:
+    """Kinect depth lookup at 2D keypoints (thesis 3.1.3)."""
+
+    radius_px: int = _setting(2, "half size of the neighbourhood whose valid pixels' median is the depth (px)", min=0, max=10)
+    surface_offset_mm: float = _setting(8.0, "skin surface to joint centre, added to the measured depth (mm)", min=0.0, max=30.0)
+
+
+@dataclass(frozen=True)
 class FusionSettings:
     """Multi-view + depth fusion of 3D keypoints (thesis 3.1.2)."""
 
-    depth_weight: float = _setting(0.2, "weight lambda of the Kinect depth residual (thesis: 0.2)", min=0.0)
+    depth_weight: float = _setting(0.2, "weight lambda of the Kinect depth residual in mm against pixels (thesis: 0.2)", min=0.0)
+    outlier_px: float = _setting(15.0, "drop a view whose reprojection error exceeds this while 2 views remain (px)", min=0.0, min_exclusive=True)
 
 
 @dataclass(frozen=True)
 class SmoothingSettings:
-    """Sliding-window temporal smoothing of 3D keypoints (thesis 3.1.4)."""
+    """Temporal smoothing of 3D keypoints (thesis 3.1.4)."""
 
     window: int = _setting(5, "window size W in frame sets (thesis: 5)", min=1)
+    method: Literal["thesis", "savgol", "none"] = _setting("savgol", "thesis (trailing mean of W), savgol (centred Savitzky-Golay, order 2, over 2W-1) or none")
+    max_gap: int = _setting(5, "gaps up to this many frame sets are bridged by the smoother; longer ones stay NaN", min=0)
 
 
 @dataclass(frozen=True)
@@ -83,6 +94,7 @@ class Settings:
 
     sync: SyncSettings = field(default_factory=SyncSettings)
     keypoints: KeypointSettings = field(default_factory=KeypointSettings)
+    depth: DepthSettings = field(default_factory=DepthSettings)
     fusion: FusionSettings = field(default_factory=FusionSettings)
     smoothing: SmoothingSettings = field(default_factory=SmoothingSettings)
     stages: StageSettings = field(default_factory=StageSettings)

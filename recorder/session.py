@@ -515,6 +515,11 @@ class Session:
     def _segments(self, info: StreamInfo) -> list[Path]:
         return sorted((self.path / "streams").glob(f"{info.name}-[0-9][0-9][0-9][0-9][0-9][0-9].mkv"))
 
+    def stream_files(self, stream: str) -> list[Path]:
+        """The files of a stream: its timestamp table and its segments (closed and open)."""
+        info = self.streams[stream]
+        return [self.path / info.timestamps_file, *self._segments(info), *sorted((self.path / "streams").glob(f"{info.name}-*.mkv.part"))]
+
     def frames(self, stream: str, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         """Decode frames ``start .. stop-1`` of a stream in order.
 

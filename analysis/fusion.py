@@ -1,0 +1,235 @@
+"""Multi-view + depth fusion of 2D keypoints into metric 3D (thesis 3.1.2-3.1.4), batched.
+
+For every point (a joint in a frame set) seen in at least two views: the DLT solution (SVD of the
+stacked projection equations, on undistorted normalised coordinates), then Levenberg-Marquardt
+refinement of
+
+    sum_v || f_v * (pi_v(X) - x_v) ||^2  +  (lambda * (z_k(X) - d_k))^2
+
+where the first term is the reprojection error in pixels (undistorted, scaled by each camera's
+focal lengths) and the second the Kinect depth residual in **millimetres** (``z_k`` the point's
+depth in the Kinect colour frame, ``d_k`` the measured depth plus the surface-to-centre offset).
+So lambda = 0.2 (the thesis value) weighs 1 mm of depth disagreement like 0.2 px of reprojection.
+A view whose reprojection error exceeds ``outlier_px`` is dropped (and recorded) while at least two
+views remain. One view plus valid depth: back-projection. Otherwise NaN, with the reason.
+
+Everything is one batched computation over all points: no Python loop over points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from recorder.arrays import check_shape
+from recorder.rig import Rig, undistort_points
+
+REASONS = ("ok", "one view + depth", "too few views", "solver diverged")
+OK, ONE_VIEW_DEPTH, TOO_FEW, DIVERGED = range(4)
+
+
+@dataclass(frozen=True)
+class FusionOptions:
+    """How points are fused."""
+
+    depth_weight: float = 0.2  # lambda: weight of the depth residual (mm) against pixels
+    use_depth: bool = True
+    refine: bool = True  # Levenberg-Marquardt after DLT
+    outlier_px: float = 15.0
+    iterations: int = 8
+    depth_offset_mm: float = 8.0  # skin surface to joint centre, added to the measured depth
+
+
+@dataclass
+class Fused:
+    """Fused 3D points.
+
+    Attributes
+    ----------
+    X
+        ``(N, 3)`` metres, world frame; NaN where not fused.
+    n_views
+        ``(N,)`` views used.
+    reproj_px
+        ``(N,)`` RMS reprojection error over the views used, px (NaN where not fused).
+    depth_used
+        ``(N,)`` bool: the depth residual took part.
+    rejected
+        ``(N, V)`` bool: views dropped as outliers.
+    reason
+        ``(N,)`` int index into :data:`REASONS`.
+    """
+
+    X: np.ndarray
+    n_views: np.ndarray
+    reproj_px: np.ndarray
+    depth_used: np.ndarray
+    rejected: np.ndarray
+    reason: np.ndarray
+
+
+def normalise_views(rig: Rig, px: np.ndarray) -> np.ndarray:
+    """Undistorted normalised coordinates of ``(V, N, 2)`` pixels (views in rig order); NaN stays NaN."""
+    check_shape("px", px, (len(rig), "N", 2))
+    out = np.full(px.shape, np.nan)
+    for v, cam in enumerate(rig):
+        ok = np.all(np.isfinite(px[v]), axis=1)
+        if ok.any():
+            out[v, ok] = undistort_points(cam, px[v, ok])
+    return out
+
+
+def dlt(Rt: np.ndarray, xy: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Batched linear triangulation.
+
+    Parameters
+    ----------
+    Rt
+        ``(V, 3, 4)`` world-to-camera ``[R | t]`` per view.
+    xy
+        ``(N, V, 2)`` undistorted normalised coordinates.
+    mask
+        ``(N, V)`` bool: the view observed the point.
+
+    Returns
+    -------
+    ``(N, 3)`` metres; NaN where fewer than two views.
+    """
+    x = np.where(mask[..., None], xy, 0.0)
+    rows_u = x[..., 0, None] * Rt[None, :, 2, :] - Rt[None, :, 0, :]  # (N, V, 4)
+    rows_v = x[..., 1, None] * Rt[None, :, 2, :] - Rt[None, :, 1, :]
+    A = np.concatenate([rows_u, rows_v], axis=1) * np.concatenate([mask, mask], axis=1)[..., None]
+    # scale rows to unit norm for conditioning
+    norms = np.linalg.norm(A, axis=2, keepdims=True)
+    A = np.divide(A, norms, out=np.zeros_like(A), where=norms > 0)
+    _, _, vt = np.linalg.svd(A)
+    H = vt[:, -1, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        X = H[:, :3] / H[:, 3:4]
+    X[mask.sum(axis=1) < 2] = np.nan
+    return X
+
+
+def _residuals(X, Rt, focal, xy, mask, depth_mm, depth_on, lam):
+    """Residuals ``(N, 2V + 1)`` and Jacobians ``(N, 2V + 1, 3)``; masked entries are zero."""
+    R, t = Rt[:, :, :3], Rt[:, :, 3]
+    cam = np.einsum("vij,nj->nvi", R, X) + t[None]  # (N, V, 3)
+    z = cam[..., 2]
+    safe = np.where(np.abs(z) > 1e-9, z, 1e-9)
+    u = cam[..., 0] / safe
+    v = cam[..., 1] / safe
+    ru = focal[None, :, 0] * (u - xy[..., 0])
+    rv = focal[None, :, 1] * (v - xy[..., 1])
+    ju = focal[None, :, 0, None] * (R[None, :, 0, :] - u[..., None] * R[None, :, 2, :]) / safe[..., None]
+    jv = focal[None, :, 1, None] * (R[None, :, 1, :] - v[..., None] * R[None, :, 2, :]) / safe[..., None]
+    m = mask.astype(float)
+    r = np.concatenate([ru * m, rv * m], axis=1)
+    J = np.concatenate([ju * m[..., None], jv * m[..., None]], axis=1)
+    # depth residual in the world (Kinect colour) camera: view 0 has R = I, t = 0
+    zk = cam[:, 0, 2]
+    rd = np.where(depth_on, lam * (zk * 1000.0 - depth_mm), 0.0)
+    jd = np.where(depth_on[:, None], lam * 1000.0 * R[0, 2][None, :], 0.0)
+    return np.concatenate([r, rd[:, None]], axis=1), np.concatenate([J, jd[:, None, :]], axis=1)
+
+
+def levenberg_marquardt(X0, Rt, focal, xy, mask, depth_mm, depth_on, lam, iterations):
+    """Batched LM over all points at once; each point keeps its own damping."""
+    X = X0.copy()
+    r, J = _residuals(X, Rt, focal, xy, mask, depth_mm, depth_on, lam)
+    cost = np.sum(r * r, axis=1)
+    mu = np.full(X.shape[0], 1e-3)
+    eye = np.eye(3)
+    for _ in range(iterations):
+        H = np.einsum("nmi,nmj->nij", J, J)
+        g = np.einsum("nmi,nm->ni", J, r)
+        damp = H + mu[:, None, None] * (np.einsum("nii->ni", H)[:, :, None] * eye + 1e-12 * eye)
+        step = -np.linalg.solve(damp, g[..., None])[..., 0]
+        Xn = X + step
+        rn, Jn = _residuals(Xn, Rt, focal, xy, mask, depth_mm, depth_on, lam)
+        cn = np.sum(rn * rn, axis=1)
+        better = np.isfinite(cn) & (cn <= cost)
+        X[better], r[better], J[better], cost[better] = Xn[better], rn[better], Jn[better], cn[better]
+        mu = np.where(better, mu / 3, mu * 4)
+    return X
+
+
+def fuse_points(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: FusionOptions | None = None) -> Fused:
+    """Fuse 2D observations of ``N`` points into 3D.
+
+    Parameters
+    ----------
+    rig
+        The cameras; view ``v`` of ``px`` is ``rig.cameras[v]``; the first camera must be the world
+        camera (the one with depth).
+    px
+        ``(V, N, 2)`` distorted pixel coordinates; NaN where a view did not see the point.
+    depth_mm
+        ``(N,)`` measured Kinect depth at the point's pixel (mm, NaN if invalid), or None.
+    options
+        Solver options.
+    """
+    options = FusionOptions() if options is None else options
+    V = len(rig)
+    check_shape("px", px, (V, "N", 2))
+    if rig.cameras[0].name != rig.world_camera:
+        raise ValueError("the first camera of the rig must be the world camera")
+    N = px.shape[1]
+    xy = np.moveaxis(normalise_views(rig, px), 0, 1)  # (N, V, 2)
+    mask = np.all(np.isfinite(xy), axis=2)
+    Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in rig])
+    focal = np.array([[c.K[0, 0], c.K[1, 1]] for c in rig])
+    if depth_mm is None or not options.use_depth:
+        depth = np.full(N, np.nan)
+    else:
+        depth = check_shape("depth_mm", np.asarray(depth_mm, float), (N,)) + options.depth_offset_mm
+    depth_on = np.isfinite(depth) & mask[:, 0]
+    lam = options.depth_weight
+    rejected = np.zeros((N, V), bool)
+    X = dlt(Rt, np.nan_to_num(xy), mask)
+    if options.refine:
+        todo = mask.sum(axis=1) >= 2
+        for _ in range(max(0, V - 2) + 1):
+            X[todo] = levenberg_marquardt(
+                X[todo], Rt, focal, np.nan_to_num(xy[todo]), mask[todo], np.nan_to_num(depth[todo]), depth_on[todo], lam, options.iterations
+            )
+            err = _view_errors(X, Rt, focal, xy, mask)
+            worst = np.argmax(np.where(mask, err, -1.0), axis=1)
+            drop = todo & (mask.sum(axis=1) >= 3) & (err[np.arange(N), worst] > options.outlier_px)
+            if not drop.any():
+                break
+            mask[drop, worst[drop]] = False
+            rejected[drop, worst[drop]] = True
+            depth_on &= mask[:, 0]
+            X[drop] = dlt(Rt, np.nan_to_num(xy[drop]), mask[drop])
+            todo = drop
+    n_views = mask.sum(axis=1)
+    reason = np.full(N, OK)
+    # one view + depth: back-project from the world camera
+    single = (n_views == 1) & mask[:, 0] & np.isfinite(depth)
+    if single.any():
+        z = depth[single] / 1000.0
+        X[single] = np.column_stack([xy[single, 0, 0] * z, xy[single, 0, 1] * z, z])
+        reason[single] = ONE_VIEW_DEPTH
+    few = (n_views < 2) & ~single
+    X[few] = np.nan
+    reason[few] = TOO_FEW
+    bad = ~few & ~np.all(np.isfinite(X), axis=1)
+    reason[bad] = DIVERGED
+    X[bad] = np.nan
+    err = _view_errors(X, Rt, focal, xy, mask)
+    sq = np.where(mask, err**2, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        reproj = np.sqrt(sq.sum(axis=1) / n_views)
+    reproj[(n_views < 2) | bad] = np.nan  # one view (+ depth) reprojects exactly: no error figure
+    return Fused(X, n_views, reproj, depth_on & ~few & ~bad, rejected, reason)
+
+
+def _view_errors(X, Rt, focal, xy, mask):
+    """``(N, V)`` reprojection error in px (undistorted, focal-scaled); NaN where not observed."""
+    cam = np.einsum("vij,nj->nvi", Rt[:, :, :3], X) + Rt[None, :, :, 3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        uv = cam[..., :2] / cam[..., 2:3]
+    d = (uv - xy) * focal[None]
+    err = np.linalg.norm(d, axis=2)
+    return np.where(mask, err, np.nan)

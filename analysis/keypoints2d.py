@@ -1,0 +1,132 @@
+"""2D keypoints step: MediaPipe's hand landmarker in every view, views in parallel processes.
+
+Each colour stream is decoded in order and fed to ``HandLandmarker`` in VIDEO mode (timestamps
+from the stream's host clock). With ``max_hands`` > 1 the right hand is the detection that
+continues the previous frame's hand (nearest wrist), not MediaPipe's handedness label, which
+swaps on cameras that do not mirror. The result is indexed by the sync step's frame sets:
+``analysis/keypoints2d.npz`` with ``px (V, T, 21, 2)`` pixels (NaN where absent), ``score (V, T)``
+and ``present (V, T)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from analysis.context import StepContext
+from analysis.hand_model import resolve
+from analysis.sync import OUTPUT as SYNC_OUTPUT
+from analysis.sync import read_frame_sets
+
+logger = logging.getLogger(__name__)
+
+OUTPUT = "keypoints2d.npz"
+
+
+@dataclass
+class StreamKeypoints:
+    """Per frame of one stream: ``px (N, 21, 2)`` (NaN = no hand), ``score (N,)``, and ms per frame."""
+
+    stream: str
+    px: np.ndarray
+    score: np.ndarray
+    ms_per_frame: float
+
+
+def _choose(hands: list[np.ndarray], previous: np.ndarray | None) -> int:
+    if previous is None or len(hands) == 1:
+        return 0
+    return int(np.argmin([np.linalg.norm(h[0] - previous[0]) for h in hands]))
+
+
+def detect_stream(session_path: str, stream: str, model_path: str, confidence: float, max_hands: int, log_path: str | None = None) -> StreamKeypoints:
+    """Run the hand landmarker over every frame of one stream (a worker process).
+
+    ``log_path``: MediaPipe's C++ runtime logs to file descriptor 2 and ignores Python's logging;
+    in a worker process we point that descriptor at this file instead of the terminal.
+    """
+    import time
+
+    if log_path is not None:
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        os.dup2(fd, 2)
+        os.close(fd)
+    import mediapipe as mp
+    from mediapipe.tasks.python import BaseOptions
+    from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode
+
+    from recorder.session import open_session
+
+    session = open_session(session_path)
+    spec = session.streams[stream].spec
+    ts = session.timestamps(stream).host_time_ns
+    n = len(ts)
+    px = np.full((n, 21, 2), np.nan)
+    score = np.full(n, np.nan)
+    options = HandLandmarkerOptions(
+        base_options=BaseOptions(model_asset_path=model_path),
+        running_mode=RunningMode.VIDEO,
+        num_hands=max_hands,
+        min_hand_detection_confidence=confidence,
+    )
+    previous = None
+    start = time.perf_counter()
+    with HandLandmarker.create_from_options(options) as landmarker:
+        for i, frame in enumerate(session.frames(stream)):
+            image = mp.Image(image_format=mp.ImageFormat.SRGB, data=np.ascontiguousarray(frame[..., ::-1]))
+            result = landmarker.detect_for_video(image, int((ts[i] - ts[0]) // 1_000_000))
+            if not result.hand_landmarks:
+                continue
+            hands = [np.array([[p.x * spec.width, p.y * spec.height] for p in lm]) for lm in result.hand_landmarks]
+            k = _choose(hands, previous)
+            px[i] = hands[k]
+            score[i] = result.handedness[k][0].score if result.handedness else np.nan
+            previous = hands[k]
+    elapsed = time.perf_counter() - start
+    return StreamKeypoints(stream, px, score, 1000 * elapsed / max(n, 1))
+
+
+def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
+    """The pipeline step (see the module docstring)."""
+    session = ctx.session
+    settings = ctx.procedure.settings.keypoints
+    model = resolve(hand_model)
+    sets = read_frame_sets(ctx.analysis_dir / SYNC_OUTPUT)
+    rig = session.rig()
+    views = [rig.world_camera, *(n for n in rig.names if n != rig.world_camera)]
+    streams = {v: next(n for n, i in session.streams.items() if i.spec.kind == "colour" and i.spec.camera == v) for v in views}
+    results: dict[str, StreamKeypoints] = {}
+    workers = max(1, min(len(views), os.cpu_count() or 1))
+    log = str(ctx.analysis_dir / "mediapipe.log")
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {
+            pool.submit(detect_stream, str(session.path), streams[v], str(model.path), settings.detection_confidence, settings.max_hands, log): v for v in views
+        }
+        for done, fut in enumerate(as_completed(futures)):
+            results[futures[fut]] = fut.result()
+            ctx.progress(done + 1, len(views))
+    T = len(sets)
+    px = np.full((len(views), T, 21, 2), np.nan)
+    score = np.full((len(views), T), np.nan)
+    for v, view in enumerate(views):
+        idx = sets.frame_index[streams[view]]
+        have = ~np.ma.getmaskarray(idx)
+        px[v, have] = results[view].px[idx.data[have]]
+        score[v, have] = results[view].score[idx.data[have]]
+    present = np.all(np.isfinite(px[..., 0]), axis=2)
+    ctx.save_npz(OUTPUT, views=np.array(views), px=px, score=score, present=present, time_ns=sets.time_ns, model=str(model.path))
+    lines = [f"hand model {model.describe()}, detection confidence {settings.detection_confidence}, {settings.max_hands} hand(s)"]
+    for v, view in enumerate(views):
+        lines.append(f"  {view:<8} hand in {int(present[v].sum())}/{T} frame sets ({100 * present[v].mean():.1f}%), {results[view].ms_per_frame:.1f} ms/frame")
+    return lines
+
+
+def load(path: Path) -> dict[str, np.ndarray]:
+    """Read ``keypoints2d.npz``."""
+    with np.load(path, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}

@@ -1,0 +1,144 @@
+"""Fusion and smoothing steps: 2D keypoints + depth -> metric 3D hand per frame set.
+
+``keypoints3d`` fuses with :func:`analysis.fusion.fuse_points` (all joints of all frame sets in
+one batched solve) and writes ``analysis/keypoints3d_raw.parquet``; ``smooth`` applies the
+configured filter and writes ``analysis/keypoints3d.parquet``. Both tables are long: one row per
+(frame set, joint) with ``set_index, time_ns, joint, x_m, y_m, z_m, n_views, reproj_px,
+depth_used, valid, reason``; the smoothed table adds ``raw_x_m .. raw_z_m``, ``interpolated`` and
+``long_gap``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from analysis import depth as depth_step
+from analysis import keypoints2d
+from analysis.context import StepContext
+from analysis.fusion import REASONS, FusionOptions, fuse_points
+from analysis.smoothing import smooth
+from recorder.errors import SessionError
+from recorder.rig import Rig
+
+RAW = "keypoints3d_raw.parquet"
+OUTPUT = "keypoints3d.parquet"
+JOINT_NAMES = (
+    "wrist",
+    "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip",
+    "index_mcp", "index_pip", "index_dip", "index_tip",
+    "middle_mcp", "middle_pip", "middle_dip", "middle_tip",
+    "ring_mcp", "ring_pip", "ring_dip", "ring_tip",
+    "little_mcp", "little_pip", "little_dip", "little_tip",
+)  # fmt: skip
+
+
+def _nanmedian(a: np.ndarray) -> float:
+    finite = a[np.isfinite(a)]
+    return float(np.median(finite)) if finite.size else float("nan")
+
+
+def ordered_rig(rig: Rig, views: list[str]) -> Rig:
+    """The rig with its cameras in the order of ``views`` (world camera first)."""
+    return Rig(tuple(rig[v] for v in views), rig.world_camera, rig.source, rig.metadata)
+
+
+def fuse_session(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: FusionOptions) -> dict[str, np.ndarray]:
+    """Fuse ``(V, T, 21, 2)`` pixels (+ ``(T, 21)`` depth) into arrays shaped ``(T, 21, ...)``."""
+    V, T = px.shape[:2]
+    flat = px.reshape(V, T * 21, 2)
+    d = None if depth_mm is None else depth_mm.reshape(T * 21)
+    f = fuse_points(rig, flat, d, options)
+    return {
+        "X": f.X.reshape(T, 21, 3),
+        "n_views": f.n_views.reshape(T, 21),
+        "reproj_px": f.reproj_px.reshape(T, 21),
+        "depth_used": f.depth_used.reshape(T, 21),
+        "reason": f.reason.reshape(T, 21),
+    }
+
+
+def _table(time_ns: np.ndarray, fused: dict[str, np.ndarray], X: np.ndarray, extra: dict[str, np.ndarray] | None = None) -> pa.Table:
+    T = X.shape[0]
+    cols = {
+        "set_index": pa.array(np.repeat(np.arange(T), 21)),
+        "time_ns": pa.array(np.repeat(time_ns, 21)),
+        "joint": pa.array(np.tile(np.arange(21), T).astype(np.int8)),
+        "x_m": pa.array(X[..., 0].ravel()),
+        "y_m": pa.array(X[..., 1].ravel()),
+        "z_m": pa.array(X[..., 2].ravel()),
+        "n_views": pa.array(fused["n_views"].ravel().astype(np.int8)),
+        "reproj_px": pa.array(fused["reproj_px"].ravel()),
+        "depth_used": pa.array(fused["depth_used"].ravel()),
+        "valid": pa.array(np.all(np.isfinite(X), axis=2).ravel()),
+        "reason": pa.array(np.array(REASONS)[fused["reason"].ravel()]).dictionary_encode(),
+    }
+    for k, v in (extra or {}).items():
+        cols[k] = pa.array(v.ravel())
+    return pa.table(cols)
+
+
+def read_keypoints3d(path: Path) -> dict[str, np.ndarray]:
+    """Read a keypoints table back into ``(T, 21, ...)`` arrays (``X`` in metres)."""
+    try:
+        t = pq.read_table(path)
+    except FileNotFoundError:
+        raise SessionError(path, "missing: run `asmcheck analyze` first") from None
+    T = len(t) // 21
+    out = {"X": np.stack([t.column(c).to_numpy() for c in ("x_m", "y_m", "z_m")], axis=1).reshape(T, 21, 3)}
+    out["time_ns"] = t.column("time_ns").to_numpy()[::21]
+    for c in ("n_views", "reproj_px", "depth_used", "valid"):
+        out[c] = t.column(c).to_numpy(zero_copy_only=False).reshape(T, 21)
+    out["reason"] = np.array(t.column("reason").to_pylist()).reshape(T, 21)
+    return out
+
+
+def run_fusion(ctx: StepContext) -> list[str]:
+    """The ``keypoints3d`` step."""
+    kp = keypoints2d.load(ctx.analysis_dir / keypoints2d.OUTPUT)
+    depth = np.load(ctx.analysis_dir / depth_step.OUTPUT)["depth_mm"]
+    views = [str(v) for v in kp["views"]]
+    rig = ordered_rig(ctx.session.rig(), views)
+    s = ctx.procedure.settings
+    options = FusionOptions(
+        depth_weight=s.fusion.depth_weight, outlier_px=s.fusion.outlier_px, depth_offset_mm=s.depth.surface_offset_mm, use_depth=bool(np.isfinite(depth).any())
+    )
+    fused = fuse_session(rig, kp["px"], depth, options)
+    ctx.progress(1, 1)
+    pq.write_table(_table(kp["time_ns"], fused, fused["X"]), ctx.output(RAW))
+    valid = np.all(np.isfinite(fused["X"]), axis=2)
+    counts = {r: int((fused["reason"] == i).sum()) for i, r in enumerate(REASONS)}
+    return [
+        f"{valid.mean() * 100:.1f}% of joints fused over {valid.shape[0]} frame sets; median reprojection {_nanmedian(fused['reproj_px']):.2f} px (2+ views); "
+        f"depth used for {100 * fused['depth_used'].mean():.1f}%",
+        "  " + ", ".join(f"{k}: {v}" for k, v in counts.items()),
+    ]
+
+
+def run_smoothing(ctx: StepContext) -> list[str]:
+    """The ``smooth`` step."""
+    raw = read_keypoints3d(ctx.analysis_dir / RAW)
+    s = ctx.procedure.settings.smoothing
+    X, interpolated, long_gap = smooth(raw["X"], s.method, s.window, s.max_gap)
+    fused = {k: raw[k] for k in ("n_views", "reproj_px", "depth_used")}
+    fused["reason"] = np.vectorize(REASONS.index)(raw["reason"])
+    extra = {"raw_x_m": raw["X"][..., 0], "raw_y_m": raw["X"][..., 1], "raw_z_m": raw["X"][..., 2], "interpolated": interpolated, "long_gap": long_gap}
+    pq.write_table(_table(raw["time_ns"], fused, X, extra), ctx.output(OUTPUT))
+    ctx.progress(1, 1)
+    return [f"{s.method} (W = {s.window}): {int(interpolated.sum())} joint samples bridged, {int(long_gap.sum())} left NaN in gaps > {s.max_gap} frame sets"]
+
+
+def export_csv(session_path: Path, out: Path) -> Path:
+    """Write ``keypoints3d.parquet`` as a wide CSV: one row per frame set, ``<joint>_x_m`` ... columns."""
+    k = read_keypoints3d(Path(session_path) / "analysis" / OUTPUT)
+    X = k["X"]
+    header = ["set_index", "time_ns"] + [f"{j}_{a}_m" for j in JOINT_NAMES for a in "xyz"]
+    with out.open("w", encoding="utf-8") as fh:
+        fh.write(",".join(header) + "\n")
+        for t in range(X.shape[0]):
+            vals = ["" if not np.isfinite(v) else f"{v:.6f}" for v in X[t].ravel()]
+            fh.write(f"{t},{int(k['time_ns'][t])}," + ",".join(vals) + "\n")
+    return out

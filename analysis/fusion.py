@@ -37,8 +37,10 @@ class FusionOptions:
     use_depth: bool = True
     refine: bool = True  # Levenberg-Marquardt after DLT
     outlier_px: float = 15.0
-    iterations: int = 8
+    iterations: int = 5
     depth_offset_mm: float = 8.0  # skin surface to joint centre, added to the measured depth
+    depth_gate_mm: float = 20.0  # depth farther than this from the views' own solution is an outlier (edge, background)
+    hand_gate_mm: float = 60.0  # one view + depth: the depth must lie this close to the rest of the hand (its group)
 
 
 @dataclass
@@ -103,8 +105,10 @@ def dlt(Rt: np.ndarray, xy: np.ndarray, mask: np.ndarray) -> np.ndarray:
     # scale rows to unit norm for conditioning
     norms = np.linalg.norm(A, axis=2, keepdims=True)
     A = np.divide(A, norms, out=np.zeros_like(A), where=norms > 0)
-    _, _, vt = np.linalg.svd(A)
-    H = vt[:, -1, :]
+    # the right singular vector of A for its smallest singular value = the eigenvector of A^T A for
+    # its smallest eigenvalue (a batched 4x4 symmetric eigensolve: the same SVD solution, cheaper)
+    _, vecs = np.linalg.eigh(np.matmul(A.transpose(0, 2, 1), A))
+    H = vecs[:, :, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
         X = H[:, :3] / H[:, 3:4]
     X[mask.sum(axis=1) < 2] = np.nan
@@ -141,8 +145,9 @@ def levenberg_marquardt(X0, Rt, focal, xy, mask, depth_mm, depth_on, lam, iterat
     mu = np.full(X.shape[0], 1e-3)
     eye = np.eye(3)
     for _ in range(iterations):
-        H = np.einsum("nmi,nmj->nij", J, J)
-        g = np.einsum("nmi,nm->ni", J, r)
+        Jt = J.transpose(0, 2, 1)
+        H = np.matmul(Jt, J)
+        g = np.matmul(Jt, r[..., None])[..., 0]
         damp = H + mu[:, None, None] * (np.einsum("nii->ni", H)[:, :, None] * eye + 1e-12 * eye)
         step = -np.linalg.solve(damp, g[..., None])[..., 0]
         Xn = X + step
@@ -154,7 +159,7 @@ def levenberg_marquardt(X0, Rt, focal, xy, mask, depth_mm, depth_on, lam, iterat
     return X
 
 
-def fuse_points(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: FusionOptions | None = None) -> Fused:
+def fuse_points(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: FusionOptions | None = None, group: np.ndarray | None = None) -> Fused:
     """Fuse 2D observations of ``N`` points into 3D.
 
     Parameters
@@ -168,6 +173,9 @@ def fuse_points(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: 
         ``(N,)`` measured Kinect depth at the point's pixel (mm, NaN if invalid), or None.
     options
         Solver options.
+    group
+        ``(N,)`` int: points of one hand in one frame set share a group. A one-view-plus-depth point
+        is accepted only if its depth lies within ``hand_gate_mm`` of its group's multi-view joints.
     """
     options = FusionOptions() if options is None else options
     V = len(rig)
@@ -187,6 +195,17 @@ def fuse_points(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: 
     lam = options.depth_weight
     rejected = np.zeros((N, V), bool)
     X = dlt(Rt, np.nan_to_num(xy), mask)
+    if options.refine and depth_on.any():
+        # gate the depth: a lookup that landed on the background or an edge disagrees with the views
+        multi = mask.sum(axis=1) >= 2
+        free = levenberg_marquardt(
+            X[multi], Rt, focal, np.nan_to_num(xy[multi]), mask[multi], np.zeros(int(multi.sum())), np.zeros(int(multi.sum()), bool), lam, options.iterations
+        )
+        X[multi] = free
+        z_views = (free @ Rt[0, :, :3].T + Rt[0, :, 3])[:, 2] * 1000.0
+        gate = np.ones(N, bool)
+        gate[multi] = np.abs(z_views - np.nan_to_num(depth[multi], nan=np.inf)) <= options.depth_gate_mm
+        depth_on &= gate
     if options.refine:
         todo = mask.sum(axis=1) >= 2
         for _ in range(max(0, V - 2) + 1):
@@ -207,6 +226,14 @@ def fuse_points(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: 
     reason = np.full(N, OK)
     # one view + depth: back-project from the world camera
     single = (n_views == 1) & mask[:, 0] & np.isfinite(depth)
+    if single.any() and group is not None:
+        check_shape("group", group, (N,))
+        multi = (n_views >= 2) & np.all(np.isfinite(X), axis=1)
+        z_mm = X[:, 2] * 1000.0
+        ids = np.unique(group[single])
+        med = {g: np.median(z_mm[multi & (group == g)]) for g in ids if np.any(multi & (group == g))}
+        ref = np.array([med.get(g, np.nan) for g in group[single]])
+        single[single] = ~(np.abs(depth[single] - ref) > options.hand_gate_mm)  # NaN reference: no check possible
     if single.any():
         z = depth[single] / 1000.0
         X[single] = np.column_stack([xy[single, 0, 0] * z, xy[single, 0, 1] * z, z])

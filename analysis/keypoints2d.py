@@ -11,6 +11,7 @@ and ``present (V, T)``.
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -103,7 +104,8 @@ def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
     results: dict[str, StreamKeypoints] = {}
     workers = max(1, min(len(views), os.cpu_count() or 1))
     log = str(ctx.analysis_dir / "mediapipe.log")
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    # spawn, not fork: forking a process that already runs threads (PyAV, MediaPipe) can deadlock the child
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {
             pool.submit(detect_stream, str(session.path), streams[v], str(model.path), settings.detection_confidence, settings.max_hands, log): v for v in views
         }

@@ -51,7 +51,7 @@ def fuse_session(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options:
     V, T = px.shape[:2]
     flat = px.reshape(V, T * 21, 2)
     d = None if depth_mm is None else depth_mm.reshape(T * 21)
-    f = fuse_points(rig, flat, d, options)
+    f = fuse_points(rig, flat, d, options, group=np.repeat(np.arange(T), 21))
     return {
         "X": f.X.reshape(T, 21, 3),
         "n_views": f.n_views.reshape(T, 21),

@@ -408,6 +408,57 @@ def calibrate_export(
     typer.echo(f"wrote {out}")
 
 
+bench_app = typer.Typer(help="Benchmarks: speed and accuracy, each against the obvious alternative, in one run.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("fusion")
+def bench_fusion(
+    session: Annotated[Path | None, typer.Option(help="A simulated SESSION to measure on (default: simulate one, about a minute).", show_default=False)] = None,
+    noise_px: Annotated[float, typer.Option(help="Gaussian noise added to the true 2D joints, px.")] = 2.0,
+    missing: Annotated[float, typer.Option(help="Share of 2D detections dropped.")] = 0.05,
+    seed: Annotated[int, typer.Option(help="Noise seed.")] = 0,
+    mediapipe: Annotated[bool, typer.Option(help="Also time MediaPipe per frame per view.")] = True,
+) -> None:
+    """3D fusion: error per solver variant on simulator truth, and batched vs per-point solver speed."""
+    from analysis.bench import fusion_benchmark, fusion_lines
+
+    for line in fusion_lines(fusion_benchmark(session, noise_px, missing, seed, mediapipe)):
+        typer.echo(line)
+
+
+@app.command("import")
+def import_cmd(
+    session: Annotated[Path, typer.Argument(help="New SESSION folder to write.", show_default=False)],
+    video: Annotated[list[Path], typer.Option("--video", help="A synchronised video, one per camera, in the calibration's camera order (repeatable).")],
+    calibration: Annotated[Path, typer.Option(help="Rig JSON, or a folder of the reference rig's .dat files.")],
+    depth: Annotated[Path | None, typer.Option(help="16-bit depth video registered to the first camera.", show_default=False)] = None,
+    unit_m: Annotated[float, typer.Option("--unit-m", help="Metres per translation unit of a .dat calibration.")] = 1.0,
+    procedure: ProcedureOpt = None,
+) -> None:
+    """Build a SESSION from existing synchronised videos plus a calibration, so they can be analysed."""
+    from recorder.config import load_procedure
+    from recorder.importer import import_videos
+
+    with _progress_bar("import") as bar:
+        task = bar.add_task("import", total=None)
+        out = import_videos(session, video, calibration, depth, unit_m, load_procedure(procedure), progress=lambda d, t: bar.update(task, completed=d, total=t))
+    typer.echo(f"wrote {out}")
+
+
+@app.command("export")
+def export_cmd(
+    session: SessionArg,
+    csv: Annotated[Path, typer.Option("--csv", help="CSV file to write: one row per frame set, <joint>_x_m ... columns (smoothed 3D keypoints).")],
+    force: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
+) -> None:
+    """Export a session's 3D hand keypoints."""
+    from analysis.keypoints3d import export_csv
+
+    _refuse_overwrite(csv, force)
+    typer.echo(f"wrote {export_csv(session, csv)}")
+
+
 def main() -> None:
     """Console-script entry point: runs the app and turns AsmcheckError into exit code 2."""
     try:

@@ -9,6 +9,8 @@ from analysis.pipeline import STEPS, Step, run_pipeline
 from analysis.sync import read_frame_sets
 from recorder.errors import ConfigError, SessionError
 
+SYNC = STEPS[:1]  # the runner's behaviour, tested on its first step alone
+
 
 class Recorder:
     def __init__(self) -> None:
@@ -26,34 +28,34 @@ class Recorder:
 
 def test_sync_step_writes_and_then_skips(session_dir: Path) -> None:
     rec = Recorder()
-    out = run_pipeline(session_dir, reporter=rec)
+    out = run_pipeline(session_dir, steps=SYNC, reporter=rec)
     assert [(o.name, o.status) for o in out] == [("sync", "ran")]
     assert ("progress", "sync", 4, 4) in rec.calls
     sets = read_frame_sets(session_dir / "analysis" / "sync.parquet")
     assert len(sets) == 40 and sets.complete.all()
     assert any("40 frame sets" in line for line in out[0].lines)
-    again = run_pipeline(session_dir)
+    again = run_pipeline(session_dir, steps=SYNC)
     assert [(o.name, o.status, o.reason) for o in again] == [("sync", "skipped", "up to date")]
 
 
 def test_reruns_on_settings_change_from_and_force(session_dir: Path) -> None:
-    run_pipeline(session_dir)
-    assert run_pipeline(session_dir, overrides=["settings.sync.tolerance_periods=0.25"])[0].reason == "settings changed"
-    assert run_pipeline(session_dir, overrides=["settings.sync.tolerance_periods=0.25"])[0].status == "skipped"
-    assert run_pipeline(session_dir, from_step="sync", overrides=["settings.sync.tolerance_periods=0.25"])[0].reason == "--from sync"
-    assert run_pipeline(session_dir, force=True)[0].reason == "forced"
+    run_pipeline(session_dir, steps=SYNC)
+    assert run_pipeline(session_dir, steps=SYNC, overrides=["settings.sync.tolerance_periods=0.25"])[0].reason == "settings changed"
+    assert run_pipeline(session_dir, steps=SYNC, overrides=["settings.sync.tolerance_periods=0.25"])[0].status == "skipped"
+    assert run_pipeline(session_dir, steps=SYNC, from_step="sync", overrides=["settings.sync.tolerance_periods=0.25"])[0].reason == "--from sync"
+    assert run_pipeline(session_dir, steps=SYNC, force=True)[0].reason == "forced"
     with pytest.raises(ConfigError, match="no such step"):
-        run_pipeline(session_dir, from_step="stages")
+        run_pipeline(session_dir, steps=SYNC, from_step="stages")
 
 
 def test_deleted_output_is_rebuilt(session_dir: Path) -> None:
-    run_pipeline(session_dir)
+    run_pipeline(session_dir, steps=SYNC)
     (session_dir / "analysis" / "sync.parquet").unlink()
-    assert run_pipeline(session_dir)[0].reason == "outputs missing"
+    assert run_pipeline(session_dir, steps=SYNC)[0].reason == "outputs missing"
 
 
 def test_failed_step_keeps_earlier_output(session_dir: Path, monkeypatch) -> None:
-    run_pipeline(session_dir)
+    run_pipeline(session_dir, steps=SYNC)
     target = session_dir / "analysis" / "sync.parquet"
     before = target.read_bytes()
 
@@ -77,8 +79,8 @@ def test_empty_reference_stream_is_an_error(tmp_path: Path) -> None:
     rig = small_rig()
     SessionWriter.create(tmp_path / "empty", rig, load_procedure(), small_streams(rig)).close()
     with pytest.raises(SessionError, match="has no frames"):
-        run_pipeline(tmp_path / "empty")
+        run_pipeline(tmp_path / "empty", steps=SYNC)
 
 
 def test_step_names() -> None:
-    assert pipeline.step_names() == ["sync"]
+    assert pipeline.step_names() == ["sync", "keypoints2d", "depth", "keypoints3d", "smooth"]

@@ -1,0 +1,105 @@
+"""Build a SESSION from existing synchronised video files plus a calibration (``asmcheck import``).
+
+Each video becomes the colour stream of the rig camera at the same position (the first video is
+the world camera); an optional 16-bit depth video becomes the world camera's depth stream. Frame
+times come from the videos' own timestamps (they are taken as already synchronised) on a common
+host time base.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import av
+import numpy as np
+
+from recorder.config import Procedure, load_procedure
+from recorder.errors import AsmcheckError
+from recorder.rig import Rig, load_rig
+from recorder.rig_formats import rig_from_dat
+from recorder.session import SessionWriter, StreamSpec, ensure_new_session_dir
+
+logger = logging.getLogger(__name__)
+HOST_BASE_NS = 10**12
+
+
+def _probe(path: Path) -> tuple[int, int, float, int]:
+    """Width, height, frame rate and frame count (0 if unknown) of a video."""
+    try:
+        with av.open(str(path)) as c:
+            s = c.streams.video[0]
+            rate = float(s.average_rate or s.guessed_rate or 30)
+            return s.codec_context.width, s.codec_context.height, rate, int(s.frames or 0)
+    except FileNotFoundError:
+        raise AsmcheckError(path, "video file not found") from None
+    except (av.error.FFmpegError, IndexError) as exc:
+        raise AsmcheckError(path, f"not a readable video ({exc})") from None
+
+
+def load_calibration(path: Path, sizes: Sequence[tuple[int, int]], unit_m: float) -> Rig:
+    """A rig JSON, or a folder in the reference rig's ``.dat`` text format (needs the video size)."""
+    if path.is_dir():
+        return rig_from_dat(path, sizes[0], unit_m)
+    return load_rig(path)
+
+
+def _frames(path: Path, depth: bool):
+    with av.open(str(path)) as c:
+        stream = c.streams.video[0]
+        for frame in c.decode(stream):
+            t = frame.time if frame.time is not None else None
+            yield t, (frame.to_ndarray(format="gray16le") if depth else frame.to_ndarray(format="bgr24"))
+
+
+def import_videos(
+    out: Path,
+    videos: Sequence[Path],
+    calibration: Path,
+    depth: Path | None = None,
+    unit_m: float = 1.0,
+    procedure: Procedure | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Write a SESSION at ``out`` from the videos (see the module docstring)."""
+    out = Path(out)
+    ensure_new_session_dir(out)
+    if not videos:
+        raise AsmcheckError(None, "give at least one --video")
+    probes = [_probe(Path(v)) for v in videos]
+    rig = load_calibration(Path(calibration), [(w, h) for w, h, _, _ in probes], unit_m)
+    if len(rig) != len(videos):
+        raise AsmcheckError(calibration, f"has {len(rig)} cameras but {len(videos)} videos were given")
+    for cam, (w, h, _, _), v in zip(rig, probes, videos):
+        if (cam.width, cam.height) != (w, h):
+            raise AsmcheckError(v, f"is {w}x{h} but camera {cam.name!r} is calibrated for {cam.width}x{cam.height}")
+    if rig.cameras[0].name != rig.world_camera:
+        raise AsmcheckError(calibration, f"the first video must belong to the world camera {rig.world_camera!r}")
+    streams = [StreamSpec(cam.name, "colour", cam.name, cam.width, cam.height, fps, quality=2) for cam, (_, _, fps, _) in zip(rig, probes)]
+    if depth is not None:
+        dw, dh, dfps, _ = _probe(Path(depth))
+        world = rig[rig.world_camera]
+        if (dw, dh) != (world.width, world.height):
+            raise AsmcheckError(depth, f"depth is {dw}x{dh} but must be registered to {world.name!r} ({world.width}x{world.height})")
+        streams.append(StreamSpec(f"{world.name}_depth", "depth", world.name, dw, dh, dfps))
+    total = sum(p[3] for p in probes) or None
+    done = 0
+    with SessionWriter.create(out, rig, procedure or load_procedure(), streams, station="imported videos", mode="imported") as writer:
+        sources = [(s, Path(v), False) for s, v in zip(streams, videos)]
+        if depth is not None:
+            sources.append((streams[-1], Path(depth), True))
+        for spec, path, is_depth in sources:
+            last = -1
+            for i, (t, image) in enumerate(_frames(path, is_depth)):
+                host = HOST_BASE_NS + (round(t * 1e9) if t is not None else round(i * 1e9 / spec.fps))
+                host = max(host, last + 1)
+                if is_depth:
+                    image = np.ascontiguousarray(image.astype(np.uint16))
+                writer.write(spec.name, image, host)
+                last = host
+                done += 1
+                if progress is not None and total:
+                    progress(min(done, total), total)
+        writer.event("import", videos=[str(v) for v in videos], calibration=str(calibration), depth=None if depth is None else str(depth))
+    return out

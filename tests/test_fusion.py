@@ -1,0 +1,111 @@
+"""3D fusion, depth lookup and smoothing: exactness, LM vs DLT, NaN handling, outlier views."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from analysis.depth import sample_depth
+from analysis.fusion import OK, ONE_VIEW_DEPTH, REASONS, TOO_FEW, FusionOptions, fuse_points
+from analysis.smoothing import gap_lengths, smooth, thesis_smooth
+from recorder.rig import default_rig, project
+
+RIG = default_rig()
+
+
+def _points(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.25, 0.15, n), rng.uniform(0.6, 0.75, n)])
+
+
+def _px(X: np.ndarray) -> np.ndarray:
+    return np.stack([project(c, X) for c in RIG])
+
+
+def test_dlt_is_exact_on_noise_free_data() -> None:
+    X = _points(2000)
+    f = fuse_points(RIG, _px(X), None, FusionOptions(refine=False))
+    assert np.abs(f.X - X).max() < 1e-9
+    assert np.all(f.reason == OK) and np.all(f.n_views == 3)
+
+
+def test_lm_never_worse_than_dlt() -> None:
+    X = _points(3000, 1)
+    rng = np.random.default_rng(2)
+    px = _px(X) + rng.normal(0, 2.0, (3, 3000, 2))
+    dlt = fuse_points(RIG, px, None, FusionOptions(refine=False))
+    lm = fuse_points(RIG, px, None, FusionOptions(use_depth=False))
+    # LM minimises the reprojection error DLT only approximates: per point, never worse
+    assert np.all(lm.reproj_px <= dlt.reproj_px + 1e-9)
+    e_dlt = np.linalg.norm(dlt.X - X, axis=1)
+    e_lm = np.linalg.norm(lm.X - X, axis=1)
+    assert np.median(e_lm) <= np.median(e_dlt)
+
+
+def test_depth_term_uses_millimetres_and_the_gate() -> None:
+    X = _points(500, 3)
+    rng = np.random.default_rng(4)
+    px = _px(X) + rng.normal(0, 1.0, (3, 500, 2))
+    depth = X[:, 2] * 1000 - 8.0 + rng.normal(0, 1.0, 500)
+    depth[:50] += 200.0  # background hits: must be gated out
+    f = fuse_points(RIG, px, depth, FusionOptions())
+    assert not f.depth_used[:50].any() and f.depth_used[50:].mean() > 0.95
+    assert np.median(np.linalg.norm(f.X - X, axis=1)) < 0.003
+
+
+def test_nan_in_nan_out_with_a_reason() -> None:
+    X = _points(4, 5)
+    px = _px(X)
+    px[1:, 0] = np.nan  # point 0: only the Kinect, no depth
+    px[1:, 1] = np.nan  # point 1: only the Kinect, with depth
+    px[:, 2] = np.nan  # point 2: nowhere
+    depth = np.array([np.nan, X[1, 2] * 1000 - 8.0, np.nan, np.nan])
+    f = fuse_points(RIG, px, depth, FusionOptions())
+    assert [REASONS[r] for r in f.reason] == [REASONS[TOO_FEW], REASONS[ONE_VIEW_DEPTH], REASONS[TOO_FEW], REASONS[OK]]
+    assert np.isnan(f.X[0]).all() and np.isnan(f.X[2]).all() and np.isnan(f.reproj_px[[0, 1, 2]]).all()
+    assert np.linalg.norm(f.X[1] - X[1]) < 1e-6 and np.linalg.norm(f.X[3] - X[3]) < 1e-6
+
+
+def test_gross_outlier_view_is_rejected() -> None:
+    X = _points(300, 6)
+    rng = np.random.default_rng(7)
+    px = _px(X) + rng.normal(0, 1.0, (3, 300, 2))
+    px[2, :30] += 80.0  # the right webcam found something else for 30 points
+    f = fuse_points(RIG, px, None, FusionOptions(use_depth=False))
+    assert f.rejected[:30, 2].all() and not f.rejected[30:].any()
+    assert np.all(f.n_views[:30] == 2)
+    assert np.median(np.linalg.norm(f.X[:30] - X[:30], axis=1)) < 0.005
+
+
+def test_depth_lookup_is_robust() -> None:
+    depth = np.full((40, 40), 800, np.uint16)
+    depth[10:14, 10:14] = 0  # a hole
+    depth[20, 20] = 3000  # a flying pixel
+    out = sample_depth(depth, np.array([[11.0, 11.0], [20.0, 20.0], [np.nan, 3.0], [-10.0, 5.0], [12.0, 12.0]]), radius=2)
+    assert out[0] == 800 and out[1] == 800 and np.isnan(out[2]) and np.isnan(out[3])
+    hole = sample_depth(depth, np.array([[11.5, 11.5]]), radius=1)
+    assert np.isnan(hole[0])
+
+
+def test_thesis_filter_skips_invalid_and_shortens_at_start() -> None:
+    x = np.array([1.0, 2.0, np.nan, 4.0, 5.0, 6.0])[:, None]
+    out = thesis_smooth(x, 3)[:, 0]
+    np.testing.assert_allclose(out, [1.0, 1.5, 1.5, 3.0, 4.5, 5.0])
+
+
+def test_long_gaps_stay_nan_and_are_flagged() -> None:
+    t = np.arange(60, dtype=float)
+    X = np.stack([np.stack([t, t * 0, t * 0], axis=1)] * 21, axis=1)  # (T, 21, 3)
+    X[10:12] = np.nan  # short gap: bridged
+    X[30:40] = np.nan  # long gap: kept
+    out, interpolated, long_gap = smooth(X, "savgol", 5, max_gap=5)
+    assert interpolated[10:12].all() and np.isfinite(out[10:12]).all()
+    assert long_gap[30:40].all() and np.isnan(out[30:40]).all()
+    np.testing.assert_allclose(out[45:55, 0, 0], t[45:55], atol=1e-9)  # a line is kept exactly
+    assert gap_lengths(np.isfinite(X[:, 0, 0]))[35] == 10
+
+
+@pytest.mark.parametrize("method", ["thesis", "savgol", "none"])
+def test_smoothing_keeps_shape(method: str) -> None:
+    X = np.random.default_rng(0).normal(size=(30, 21, 3))
+    assert smooth(X, method, 5, 5)[0].shape == X.shape

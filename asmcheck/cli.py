@@ -183,17 +183,20 @@ def analyze(
     run_pipeline(session, from_step=from_step, force=force, procedure_path=procedure, overrides=settings or (), reporter=_RichReporter(), hand_model=hand_model)
 
 
-class _DefaultsToSession(TyperGroup):
-    """``asmcheck simulate OUT ...`` means ``asmcheck simulate session OUT ...``."""
+def _defaults_to(command: str) -> type[TyperGroup]:
+    """A command group where ``GROUP ARGS...`` means ``GROUP <command> ARGS...`` unless ARGS names a subcommand."""
 
-    def parse_args(self, ctx, args: list[str]) -> list[str]:
-        if args and args[0] not in self.commands and args[0] not in ("--help", "-h"):
-            args = ["session", *args]
-        return super().parse_args(ctx, args)
+    class _Group(TyperGroup):
+        def parse_args(self, ctx, args: list[str]) -> list[str]:
+            if args and args[0] not in self.commands and args[0] not in ("--help", "-h"):
+                args = [command, *args]
+            return super().parse_args(ctx, args)
+
+    return _Group
 
 
 simulate_app = typer.Typer(
-    cls=_DefaultsToSession,
+    cls=_defaults_to("session"),
     help="Simulate the station without hardware: `asmcheck simulate OUT` writes a SESSION (three rendered views, registered depth, "
     "ground truth); `asmcheck simulate calibration OUT` renders chessboard captures.",
     no_args_is_help=True,
@@ -270,17 +273,8 @@ def simulate_calibration_cmd(
     typer.echo(f"wrote {len(result.truth['images'])} images to {result.path} ({n_blur} motion-blurred); true rig in {result.path / 'true_rig.json'}")
 
 
-class _DefaultsToRun(TyperGroup):
-    """``asmcheck calibrate DIR ...`` means ``asmcheck calibrate run DIR ...``."""
-
-    def parse_args(self, ctx, args: list[str]) -> list[str]:
-        if args and args[0] not in self.commands and args[0] not in ("--help", "-h"):
-            args = ["run", *args]
-        return super().parse_args(ctx, args)
-
-
 calibrate_app = typer.Typer(
-    cls=_DefaultsToRun,
+    cls=_defaults_to("run"),
     help="Calibrate the rig from chessboard images (`asmcheck calibrate DIR ...`), or import / export other rig formats.",
     no_args_is_help=True,
 )

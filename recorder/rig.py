@@ -242,23 +242,26 @@ def undistort_points(camera: Camera, points_px: np.ndarray, iterations: int = 20
     points_px
         ``(N, 2)`` distorted pixels. NaN rows stay NaN.
     iterations
-        Fixed-point iterations (OpenCV's method); 20 reaches sub-micropixel accuracy for
-        the distortion of ordinary lenses.
+        Fixed-point iterations (OpenCV's method) before the check.
 
     Returns
     -------
     ``(N, 2)`` normalised, undistorted image coordinates ``(x / z, y / z)`` in the camera frame.
+    Points are verified by distorting them again; where the fixed point has not converged (strong
+    distortion near the image corners) Newton steps follow, and a point that still does not map
+    back to its pixel within 0.01 px is NaN: outside the region where the lens model is invertible.
     Multiply by K to get ideal pixels (see :func:`normalized_to_pixels`).
     """
     points_px = check_shape("points_px", np.asarray(points_px, dtype=float), ("N", 2))
     K = camera.K
-    yd = (points_px[:, 1] - K[1, 2]) / K[1, 1]
-    xd = (points_px[:, 0] - K[0, 2]) / K[0, 0]
-    distorted = np.stack([xd, yd], axis=-1)
+    fx, fy = K[0, 0], K[1, 1]
+    yd = (points_px[:, 1] - K[1, 2]) / fy
+    xd = (points_px[:, 0] - K[0, 2]) / fx
+    target = np.stack([xd, yd], axis=-1)
     k = np.zeros(8)
     k[: camera.dist.shape[0]] = camera.dist
     k1, k2, p1, p2, k3, k4, k5, k6 = k
-    xy = distorted.copy()
+    xy = target.copy()
     for _ in range(iterations):
         x, y = xy[:, 0], xy[:, 1]
         r2 = x * x + y * y
@@ -266,6 +269,22 @@ def undistort_points(camera: Camera, points_px: np.ndarray, iterations: int = 20
         dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
         dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         xy = np.stack([(xd - dx) * icdist, (yd - dy) * icdist], axis=-1)
+    scale = np.array([fx, fy])
+    bad = np.linalg.norm((_distort_normalized(camera, xy) - target) * scale, axis=1) > 1e-3
+    if np.any(bad):
+        z = target[bad].copy()
+        h = 1e-7
+        hx, hy = np.array([h, 0.0]), np.array([0.0, h])
+        for _ in range(30):  # Newton on distort(z) = target, numeric 2x2 Jacobian, batched
+            f0 = _distort_normalized(camera, z) - target[bad]
+            jx = (_distort_normalized(camera, z + hx) - _distort_normalized(camera, z)) / h
+            jy = (_distort_normalized(camera, z + hy) - _distort_normalized(camera, z)) / h
+            J = np.stack([jx, jy], axis=-1)
+            with np.errstate(all="ignore"):
+                z = z - np.linalg.solve(J + 1e-15 * np.eye(2), f0[..., None])[..., 0]
+        xy[bad] = z
+        still = np.linalg.norm((_distort_normalized(camera, xy) - target) * scale, axis=1) > 1e-2
+        xy[still | ~np.all(np.isfinite(xy), axis=1)] = np.nan
     return xy
 
 

@@ -124,3 +124,15 @@ def test_rig_requires_identity_world_camera() -> None:
         Rig((cam,), "cam")
     with pytest.raises(CalibrationError):
         rig_from_dict({"schema_version": 99, "cameras": []}, "x.json")
+
+
+def test_undistort_is_verified_where_the_lens_model_folds() -> None:
+    """A strong model (the reference rig's k3 = -6.4) is not invertible near the corners:
+    points there come back NaN, never as a wrong value; everything else round-trips."""
+    cam = Camera("c", "rgb", 720, 720, [[926.1, 0, 356.1], [0, 925.8, 355.2], [0, 0, 1]], [-0.014, 1.419, -0.0035, -0.0036, -6.394], np.eye(3), np.zeros(3))
+    grid = np.mgrid[0:720:12, 0:720:12].reshape(2, -1).T[:, ::-1].astype(float)
+    xy = undistort_points(cam, grid)
+    ok = np.all(np.isfinite(xy), axis=1)
+    assert 0.9 < ok.mean() < 1.0
+    back = project(cam, np.column_stack([xy[ok], np.ones(ok.sum())]))
+    assert np.abs(back - grid[ok]).max() < 0.01

@@ -37,8 +37,8 @@ def fsync_path(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
-    except OSError:
-        pass
+    except OSError as exc:  # some filesystems refuse fsync on a directory; the data files were synced
+        logger.debug("fsync(%s) refused: %s", path, exc)
     finally:
         os.close(fd)
 

@@ -19,9 +19,9 @@ from scipy.optimize import least_squares
 
 from analysis.depth import sample_depth
 from analysis.fusion import FusionOptions, fuse_points, normalise_views
-from analysis.keypoints3d import ordered_rig
 from analysis.smoothing import smooth
 from analysis.sync import match_frame_sets
+from recorder.rig import reorder_rig
 from recorder.session import open_session
 
 
@@ -42,7 +42,7 @@ def prepare(session_path: Path, noise_px: float, missing: float, seed: int, radi
     truth = load_truth(session_path)
     rig = session.rig()
     views = [rig.world_camera, *(n for n in rig.names if n != rig.world_camera)]
-    rig = ordered_rig(rig, views)
+    rig = reorder_rig(rig, views)
     stamps = {v: session.timestamps(v).host_time_ns for v in views}
     sets = match_frame_sets(stamps, {v: session.streams[v].spec.fps for v in views})
     keep = sets.complete

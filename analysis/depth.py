@@ -3,7 +3,7 @@
 For each keypoint the median of the valid pixels (non-zero, inside the sensor's range) in a
 ``(2r+1) x (2r+1)`` neighbourhood; invalid or out of range becomes NaN. Depth sees the skin, not
 the joint centre: the fusion step adds ``settings.depth.surface_offset_mm``.
-Output ``analysis/depth.npz``: ``depth_mm (T, 21)``.
+Output ``analysis/depth.npz``: ``depth_mm (T, H, 21)``.
 """
 
 from __future__ import annotations
@@ -67,24 +67,24 @@ def run(ctx: StepContext) -> list[str]:
     sets = read_frame_sets(ctx.analysis_dir / SYNC_OUTPUT)
     world = str(kp["views"][0])
     depth_streams = [n for n, i in session.streams.items() if i.spec.kind == "depth" and i.spec.camera == world]
-    T = kp["px"].shape[1]
-    depth = np.full((T, 21), np.nan)
+    T, H = kp["px"].shape[1:3]
+    depth = np.full((T, H, 21), np.nan)
     if not depth_streams:
         ctx.save_npz(OUTPUT, depth_mm=depth)
         return [f"no depth stream for {world!r}: fusion uses the views only"]
     name = depth_streams[0]
     idx = sets.frame_index[name]
-    want = {int(f): t for t, f in enumerate(idx.filled(-1)) if f >= 0 and kp["present"][0, t]}
+    want = {int(f): t for t, f in enumerate(idx.filled(-1)) if f >= 0 and kp["present"][0, t].any()}
     radius = ctx.procedure.settings.depth.radius_px
     last = max(want) if want else -1
     for i, frame in enumerate(session.frames(name, 0, last + 1)):
         t = want.get(i)
         if t is not None:
-            depth[t] = sample_depth(frame, kp["px"][0, t], radius)
+            depth[t] = sample_depth(frame, kp["px"][0, t].reshape(-1, 2), radius).reshape(H, 21)
         if i % 50 == 0:
             ctx.progress(i + 1, last + 1)
     ctx.save_npz(OUTPUT, depth_mm=depth)
     valid = np.isfinite(depth)
-    seen = kp["present"][0]
+    seen = kp["present"][0]  # (T, H)
     share = valid[seen].mean() if seen.any() else float("nan")
     return [f"depth from {name!r}: valid at {100 * share:.1f}% of the Kinect keypoints it saw ({int(valid.sum())} of {int(seen.sum()) * 21})"]

@@ -1,11 +1,13 @@
 """2D keypoints step: MediaPipe's hand landmarker in every view, views in parallel processes.
 
 Each colour stream is decoded in order and fed to ``HandLandmarker`` in VIDEO mode (timestamps
-from the stream's host clock). With ``max_hands`` > 1 the right hand is the detection that
-continues the previous frame's hand (nearest wrist), not MediaPipe's handedness label, which
-swaps on cameras that do not mirror. The result is indexed by the sync step's frame sets:
-``analysis/keypoints2d.npz`` with ``px (V, T, 21, 2)`` pixels (NaN where absent), ``score (V, T)``
-and ``present (V, T)``.
+from the stream's host clock). Detections keep their slot from frame to frame (nearest wrist),
+slots are matched across views by epipolar geometry, and which slot is the right hand is decided
+in 3D by the fusion step (:func:`analysis.hands.chirality`), never by MediaPipe's handedness label,
+which swaps on cameras that do not mirror. The result is indexed by the sync step's frame sets:
+``analysis/keypoints2d.npz`` with ``px (V, T, H, 21, 2)`` pixels per hand slot (NaN where absent),
+``score (V, T, H)``, ``present (V, T, H)``, and ``dropped (V, T, H)``: detections that fit no hand of
+the world camera (epipolar check, :func:`analysis.hands.match_views`).
 """
 
 from __future__ import annotations
@@ -21,8 +23,10 @@ import numpy as np
 
 from analysis.context import StepContext
 from analysis.hand_model import resolve
+from analysis.hands import assign_slots, match_views
 from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
+from recorder.rig import reorder_rig
 
 logger = logging.getLogger(__name__)
 
@@ -31,18 +35,12 @@ OUTPUT = "keypoints2d.npz"
 
 @dataclass
 class StreamKeypoints:
-    """Per frame of one stream: ``px (N, 21, 2)`` (NaN = no hand), ``score (N,)``, and ms per frame."""
+    """Per frame of one stream: ``px (N, H, 21, 2)`` per hand slot (NaN = no hand), ``score (N, H)``, ms per frame."""
 
     stream: str
     px: np.ndarray
     score: np.ndarray
     ms_per_frame: float
-
-
-def _choose(hands: list[np.ndarray], previous: np.ndarray | None) -> int:
-    if previous is None or len(hands) == 1:
-        return 0
-    return int(np.argmin([np.linalg.norm(h[0] - previous[0]) for h in hands]))
 
 
 def detect_stream(session_path: str, stream: str, model_path: str, confidence: float, max_hands: int, log_path: str | None = None) -> StreamKeypoints:
@@ -67,15 +65,15 @@ def detect_stream(session_path: str, stream: str, model_path: str, confidence: f
     spec = session.streams[stream].spec
     ts = session.timestamps(stream).host_time_ns
     n = len(ts)
-    px = np.full((n, 21, 2), np.nan)
-    score = np.full(n, np.nan)
+    px = np.full((n, max_hands, 21, 2), np.nan)
+    score = np.full((n, max_hands), np.nan)
     options = HandLandmarkerOptions(
         base_options=BaseOptions(model_asset_path=model_path),
         running_mode=RunningMode.VIDEO,
         num_hands=max_hands,
         min_hand_detection_confidence=confidence,
     )
-    previous = None
+    previous = np.full((max_hands, 2), np.nan)  # last wrist per slot
     start = time.perf_counter()
     with HandLandmarker.create_from_options(options) as landmarker:
         for i, frame in enumerate(session.frames(stream)):
@@ -83,11 +81,11 @@ def detect_stream(session_path: str, stream: str, model_path: str, confidence: f
             result = landmarker.detect_for_video(image, int((ts[i] - ts[0]) // 1_000_000))
             if not result.hand_landmarks:
                 continue
-            hands = [np.array([[p.x * spec.width, p.y * spec.height] for p in lm]) for lm in result.hand_landmarks]
-            k = _choose(hands, previous)
-            px[i] = hands[k]
-            score[i] = result.handedness[k][0].score if result.handedness else np.nan
-            previous = hands[k]
+            hands = [np.array([[p.x * spec.width, p.y * spec.height] for p in lm]) for lm in result.hand_landmarks][:max_hands]
+            for k, slot in enumerate(assign_slots(previous, hands)):
+                px[i, slot] = hands[k]
+                score[i, slot] = result.handedness[k][0].score if result.handedness else np.nan
+                previous[slot] = hands[k][0]
     elapsed = time.perf_counter() - start
     return StreamKeypoints(stream, px, score, 1000 * elapsed / max(n, 1))
 
@@ -112,19 +110,24 @@ def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
         for done, fut in enumerate(as_completed(futures)):
             results[futures[fut]] = fut.result()
             ctx.progress(done + 1, len(views))
-    T = len(sets)
-    px = np.full((len(views), T, 21, 2), np.nan)
-    score = np.full((len(views), T), np.nan)
+    T, H = len(sets), settings.max_hands
+    px = np.full((len(views), T, H, 21, 2), np.nan)
+    score = np.full((len(views), T, H), np.nan)
     for v, view in enumerate(views):
         idx = sets.frame_index[streams[view]]
         have = ~np.ma.getmaskarray(idx)
         px[v, have] = results[view].px[idx.data[have]]
         score[v, have] = results[view].score[idx.data[have]]
-    present = np.all(np.isfinite(px[..., 0]), axis=2)
-    ctx.save_npz(OUTPUT, views=np.array(views), px=px, score=score, present=present, time_ns=sets.time_ns, model=str(model.path))
-    lines = [f"hand model {model.describe()}, detection confidence {settings.detection_confidence}, {settings.max_hands} hand(s)"]
+    px, dropped = match_views(reorder_rig(rig, views), px)
+    present = np.all(np.isfinite(px[..., 0]), axis=3)  # (V, T, H)
+    ctx.save_npz(OUTPUT, views=np.array(views), px=px, score=score, present=present, dropped=dropped, time_ns=sets.time_ns, model=str(model.path))
+    lines = [f"hand model {model.describe()}, detection confidence {settings.detection_confidence}, {H} hand(s)"]
     for v, view in enumerate(views):
-        lines.append(f"  {view:<8} hand in {int(present[v].sum())}/{T} frame sets ({100 * present[v].mean():.1f}%), {results[view].ms_per_frame:.1f} ms/frame")
+        seen = present[v].any(axis=1)
+        lines.append(
+            f"  {view:<8} hand in {int(seen.sum())}/{T} frame sets ({100 * seen.mean():.1f}%), {results[view].ms_per_frame:.1f} ms/frame"
+            + (f", {int(dropped[v].sum())} detections inconsistent with the world camera dropped" if dropped[v].any() else "")
+        )
     return lines
 
 

@@ -1,11 +1,11 @@
 """Fusion and smoothing steps: 2D keypoints + depth -> metric 3D hand per frame set.
 
-``keypoints3d`` fuses with :func:`analysis.fusion.fuse_points` (all joints of all frame sets in
-one batched solve) and writes ``analysis/keypoints3d_raw.parquet``; ``smooth`` applies the
-configured filter and writes ``analysis/keypoints3d.parquet``. Both tables are long: one row per
-(frame set, joint) with ``set_index, time_ns, joint, x_m, y_m, z_m, n_views, reproj_px,
-depth_used, valid, reason``; the smoothed table adds ``raw_x_m .. raw_z_m``, ``interpolated`` and
-``long_gap``.
+``keypoints3d`` fuses with :func:`analysis.fusion.fuse_points` (all joints of all hands of all
+frame sets in one batched solve) and writes ``analysis/keypoints3d_raw.parquet``; ``smooth``
+applies the configured filter and writes ``analysis/keypoints3d.parquet``. Both tables are long:
+one row per (frame set, hand, joint) with ``set_index, time_ns, hand, joint, x_m, y_m, z_m,
+n_views, reproj_px, depth_used, valid, reason``; hand 0 is the right hand (with ``max_hands`` = 2,
+hand 1 the left); the smoothed table adds ``raw_x_m .. raw_z_m``, ``interpolated``, ``long_gap``.
 """
 
 from __future__ import annotations
@@ -20,9 +20,10 @@ from analysis import depth as depth_step
 from analysis import keypoints2d
 from analysis.context import StepContext
 from analysis.fusion import REASONS, FusionOptions, fuse_points
+from analysis.hands import steady_chirality
 from analysis.smoothing import smooth
 from recorder.errors import SessionError
-from recorder.rig import Rig
+from recorder.rig import Rig, reorder_rig
 
 RAW = "keypoints3d_raw.parquet"
 OUTPUT = "keypoints3d.parquet"
@@ -41,58 +42,70 @@ def _nanmedian(a: np.ndarray) -> float:
     return float(np.median(finite)) if finite.size else float("nan")
 
 
-def ordered_rig(rig: Rig, views: list[str]) -> Rig:
-    """The rig with its cameras in the order of ``views`` (world camera first)."""
-    return Rig(tuple(rig[v] for v in views), rig.world_camera, rig.source, rig.metadata)
-
-
 def fuse_session(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: FusionOptions) -> dict[str, np.ndarray]:
-    """Fuse ``(V, T, 21, 2)`` pixels (+ ``(T, 21)`` depth) into arrays shaped ``(T, 21, ...)``."""
-    V, T = px.shape[:2]
-    flat = px.reshape(V, T * 21, 2)
-    d = None if depth_mm is None else depth_mm.reshape(T * 21)
-    f = fuse_points(rig, flat, d, options, group=np.repeat(np.arange(T), 21))
-    return {
-        "X": f.X.reshape(T, 21, 3),
-        "n_views": f.n_views.reshape(T, 21),
-        "reproj_px": f.reproj_px.reshape(T, 21),
-        "depth_used": f.depth_used.reshape(T, 21),
-        "reason": f.reason.reshape(T, 21),
+    """Fuse ``(V, T, H, 21, 2)`` pixels (+ ``(T, H, 21)`` depth) into arrays shaped ``(T, H, 21, ...)``.
+
+    With two or more hand slots, each frame set's slots are re-ordered so slot 0 is the most
+    right-handed (:func:`analysis.hands.steady_chirality`).
+    """
+    V, T, H = px.shape[:3]
+    flat = px.reshape(V, T * H * 21, 2)
+    d = None if depth_mm is None else depth_mm.reshape(T * H * 21)
+    f = fuse_points(rig, flat, d, options, group=np.repeat(np.arange(T * H), 21))
+    out = {
+        "X": f.X.reshape(T, H, 21, 3),
+        "n_views": f.n_views.reshape(T, H, 21),
+        "reproj_px": f.reproj_px.reshape(T, H, 21),
+        "depth_used": f.depth_used.reshape(T, H, 21),
+        "reason": f.reason.reshape(T, H, 21),
     }
+    if H > 1:
+        order = np.argsort(-np.nan_to_num(steady_chirality(out["X"]), nan=0.0), axis=1, kind="stable")  # (T, H)
+        rows = np.arange(T)[:, None]
+        out = {k: v[rows, order] for k, v in out.items()}
+    return out
 
 
 def _table(time_ns: np.ndarray, fused: dict[str, np.ndarray], X: np.ndarray, extra: dict[str, np.ndarray] | None = None) -> pa.Table:
-    T = X.shape[0]
+    """Long table, one row per (frame set, hand, joint); ``X`` is ``(T, H, 21, 3)``."""
+    T, H = X.shape[:2]
+    n = T * H * 21
     cols = {
-        "set_index": pa.array(np.repeat(np.arange(T), 21)),
-        "time_ns": pa.array(np.repeat(time_ns, 21)),
-        "joint": pa.array(np.tile(np.arange(21), T).astype(np.int8)),
-        "x_m": pa.array(X[..., 0].ravel()),
-        "y_m": pa.array(X[..., 1].ravel()),
-        "z_m": pa.array(X[..., 2].ravel()),
-        "n_views": pa.array(fused["n_views"].ravel().astype(np.int8)),
-        "reproj_px": pa.array(fused["reproj_px"].ravel()),
-        "depth_used": pa.array(fused["depth_used"].ravel()),
-        "valid": pa.array(np.all(np.isfinite(X), axis=2).ravel()),
-        "reason": pa.array(np.array(REASONS)[fused["reason"].ravel()]).dictionary_encode(),
+        "set_index": pa.array(np.repeat(np.arange(T), H * 21)),
+        "time_ns": pa.array(np.repeat(time_ns, H * 21)),
+        "hand": pa.array(np.tile(np.repeat(np.arange(H), 21), T).astype(np.int8)),
+        "joint": pa.array(np.tile(np.arange(21), T * H).astype(np.int8)),
+        "x_m": pa.array(X[..., 0].reshape(n)),
+        "y_m": pa.array(X[..., 1].reshape(n)),
+        "z_m": pa.array(X[..., 2].reshape(n)),
+        "n_views": pa.array(fused["n_views"].reshape(n).astype(np.int8)),
+        "reproj_px": pa.array(fused["reproj_px"].reshape(n)),
+        "depth_used": pa.array(fused["depth_used"].reshape(n)),
+        "valid": pa.array(np.all(np.isfinite(X), axis=-1).reshape(n)),
+        "reason": pa.array(np.array(REASONS)[fused["reason"].reshape(n)]).dictionary_encode(),
     }
     for k, v in (extra or {}).items():
-        cols[k] = pa.array(v.ravel())
+        cols[k] = pa.array(v.reshape(n))
     return pa.table(cols)
 
 
-def read_keypoints3d(path: Path) -> dict[str, np.ndarray]:
-    """Read a keypoints table back into ``(T, 21, ...)`` arrays (``X`` in metres)."""
+def read_keypoints3d(path: Path, all_hands: bool = False) -> dict[str, np.ndarray]:
+    """Read a keypoints table back into ``(T, 21, ...)`` arrays of the right hand (slot 0), or
+    ``(T, H, 21, ...)`` of every hand with ``all_hands``; ``X`` in metres."""
     try:
         t = pq.read_table(path)
     except FileNotFoundError:
         raise SessionError(path, "missing: run `asmcheck analyze` first") from None
-    T = len(t) // 21
-    out = {"X": np.stack([t.column(c).to_numpy() for c in ("x_m", "y_m", "z_m")], axis=1).reshape(T, 21, 3)}
-    out["time_ns"] = t.column("time_ns").to_numpy()[::21]
+    H = int(t.column("hand").to_numpy().max()) + 1 if len(t) else 1
+    T = len(t) // (21 * H)
+    shape = (T, H, 21)
+    out = {"X": np.stack([t.column(c).to_numpy() for c in ("x_m", "y_m", "z_m")], axis=1).reshape(*shape, 3)}
+    out["time_ns"] = t.column("time_ns").to_numpy()[:: 21 * H]
     for c in ("n_views", "reproj_px", "depth_used", "valid"):
-        out[c] = t.column(c).to_numpy(zero_copy_only=False).reshape(T, 21)
-    out["reason"] = np.array(t.column("reason").to_pylist()).reshape(T, 21)
+        out[c] = t.column(c).to_numpy(zero_copy_only=False).reshape(shape)
+    out["reason"] = np.array(t.column("reason").to_pylist()).reshape(shape)
+    if not all_hands:
+        out = {k: (v if k == "time_ns" else v[:, 0]) for k, v in out.items()}
     return out
 
 
@@ -101,7 +114,7 @@ def run_fusion(ctx: StepContext) -> list[str]:
     kp = keypoints2d.load(ctx.analysis_dir / keypoints2d.OUTPUT)
     depth = np.load(ctx.analysis_dir / depth_step.OUTPUT)["depth_mm"]
     views = [str(v) for v in kp["views"]]
-    rig = ordered_rig(ctx.session.rig(), views)
+    rig = reorder_rig(ctx.session.rig(), views)
     s = ctx.procedure.settings
     options = FusionOptions(
         depth_weight=s.fusion.depth_weight, outlier_px=s.fusion.outlier_px, depth_offset_mm=s.depth.surface_offset_mm, use_depth=bool(np.isfinite(depth).any())
@@ -109,20 +122,26 @@ def run_fusion(ctx: StepContext) -> list[str]:
     fused = fuse_session(rig, kp["px"], depth, options)
     ctx.progress(1, 1)
     pq.write_table(_table(kp["time_ns"], fused, fused["X"]), ctx.output(RAW))
-    valid = np.all(np.isfinite(fused["X"]), axis=2)
+    valid = np.all(np.isfinite(fused["X"]), axis=-1)
     counts = {r: int((fused["reason"] == i).sum()) for i, r in enumerate(REASONS)}
+    hands = "" if valid.shape[1] == 1 else f" ({valid.shape[1]} hand slots, slot 0 = right hand by chirality)"
     return [
-        f"{valid.mean() * 100:.1f}% of joints fused over {valid.shape[0]} frame sets; median reprojection {_nanmedian(fused['reproj_px']):.2f} px (2+ views); "
+        f"{valid.mean() * 100:.1f}% of joints fused over {valid.shape[0]} frame sets{hands}; "
+        f"median reprojection {_nanmedian(fused['reproj_px']):.2f} px (2+ views); "
         f"depth used for {100 * fused['depth_used'].mean():.1f}%",
         "  " + ", ".join(f"{k}: {v}" for k, v in counts.items()),
     ]
 
 
 def run_smoothing(ctx: StepContext) -> list[str]:
-    """The ``smooth`` step."""
-    raw = read_keypoints3d(ctx.analysis_dir / RAW)
+    """The ``smooth`` step (each hand slot separately)."""
+    raw = read_keypoints3d(ctx.analysis_dir / RAW, all_hands=True)
     s = ctx.procedure.settings.smoothing
-    X, interpolated, long_gap = smooth(raw["X"], s.method, s.window, s.max_gap)
+    H = raw["X"].shape[1]
+    parts = [smooth(raw["X"][:, h], s.method, s.window, s.max_gap) for h in range(H)]
+    X = np.stack([p[0] for p in parts], axis=1)
+    interpolated = np.stack([p[1] for p in parts], axis=1)
+    long_gap = np.stack([p[2] for p in parts], axis=1)
     fused = {k: raw[k] for k in ("n_views", "reproj_px", "depth_used")}
     fused["reason"] = np.vectorize(REASONS.index)(raw["reason"])
     extra = {"raw_x_m": raw["X"][..., 0], "raw_y_m": raw["X"][..., 1], "raw_z_m": raw["X"][..., 2], "interpolated": interpolated, "long_gap": long_gap}

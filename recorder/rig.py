@@ -164,6 +164,11 @@ class Rig:
         return tuple(c.name for c in self.cameras)
 
 
+def reorder_rig(rig: Rig, names: Sequence[str]) -> Rig:
+    """The rig with its cameras in the order of ``names`` (e.g. the world camera first)."""
+    return Rig(tuple(rig[n] for n in names), rig.world_camera, rig.source, rig.metadata)
+
+
 def look_at(center_world: Sequence[float], target_world: Sequence[float], down_world: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
     """World-to-camera ``(R, t)`` of a camera at ``center_world`` looking at ``target_world``.
 

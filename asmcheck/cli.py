@@ -402,6 +402,47 @@ def calibrate_export(
     typer.echo(f"wrote {out}")
 
 
+train_app = typer.Typer(help="Train the models of a new product from its sessions.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+@train_app.command("stages")
+def train_stages(
+    sessions: Annotated[list[Path], typer.Option("--sessions", help="Sessions with stage labels (simulator truth); the last --val of them validate.")],
+    out: Annotated[Path, typer.Option(help="New folder for the models and manifest.json.")],
+    mode: Annotated[str, typer.Option(help="group (one model per stage over k-1, k, k+1: the thesis's YOLO group) or single.")] = "group",
+    epochs: Annotated[int, typer.Option(help="Training epochs per model.")] = 15,
+    imgsz: Annotated[int, typer.Option(help="Square input size of the fixture crops, px.")] = 96,
+    stride: Annotated[int, typer.Option(help="Use every n-th frame of each view.")] = 3,
+    val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
+    weights: Annotated[
+        Path | None, typer.Option(help="Start from these ultralytics weights instead of the untrained yolov8n-cls.yaml.", show_default=False)
+    ] = None,
+    procedure: ProcedureOpt = None,
+) -> None:
+    """Train the stage classifiers (yolov8n-cls on fixture crops, offline, CPU); writes OUT/model_<id>.pt and OUT/manifest.json."""
+    from analysis.stage_models import train_stage_models
+    from recorder.config import load_procedure
+
+    with _progress_bar("train") as bar:
+        task = bar.add_task("train", total=None)
+        manifest = train_stage_models(
+            sessions,
+            out,
+            load_procedure(procedure),
+            mode,
+            val,
+            epochs,
+            imgsz,
+            stride,
+            weights=weights,
+            progress=lambda d, t: bar.update(task, completed=d, total=t),
+        )
+    for cell, info in manifest["cells"].items():
+        typer.echo(f"  model {cell}: stages {info['stages']}, val top-1 {info['val_top1']:.3f}, {info['seconds_per_epoch']:.1f} s/epoch")
+    typer.echo(f"wrote {out}")
+
+
 bench_app = typer.Typer(help="Benchmarks: speed and accuracy, each against the obvious alternative, in one run.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 

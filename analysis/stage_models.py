@@ -1,0 +1,257 @@
+"""Assembly-stage classifiers (thesis 3.2): datasets from sessions, training, loading, prediction.
+
+The classifier looks at the fixture, not the whole frame: each view's region of interest is the
+fixture box of the procedure (plus a margin) projected into that camera, so the workpiece fills the
+image the model sees. Datasets are ultralytics classification folders; train/val are split by
+session, never by frame (neighbouring frames are near-duplicates). Two modes (thesis 3.2.3):
+``single``, one model over all stages; ``group``, one model per stage k over stages k-1, k, k+1
+(two at the ends). Models are built from ultralytics' packaged ``yolov8n-cls.yaml`` (nothing is
+downloaded), trained offline on the CPU, and saved as plain state dicts loaded with
+``torch.load(weights_only=True)``; a group is one folder with ``manifest.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from recorder.config import Procedure
+from recorder.errors import AsmcheckError
+from recorder.rig import Camera, Rig, project
+from recorder.session import open_session
+
+logger = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"
+MODES = ("single", "group")
+
+
+def fixture_roi(camera: Camera, procedure: Procedure, margin_m: float = 0.06) -> tuple[int, int, int, int]:
+    """Square pixel box ``(x0, y0, x1, y1)`` around the procedure's fixture (grown by ``margin_m``, and
+    upwards by the workpiece's height) as seen by ``camera``, clipped to the image."""
+    if procedure.fixture is None:
+        raise AsmcheckError(None, "the procedure has no [fixture]: the stage models need its position")
+    c = np.array(procedure.fixture.center_m)
+    h = np.array(procedure.fixture.size_m) / 2 + margin_m
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h + c
+    corners = np.vstack([corners, corners - [0.0, 0.0, 0.12]])  # the workpiece grows upwards (world -z)
+    px = project(camera, corners)
+    px = px[np.all(np.isfinite(px), axis=1)]
+    if not len(px):
+        raise AsmcheckError(None, f"the fixture is not in front of camera {camera.name!r}")
+    x0, y0 = px.min(axis=0)
+    x1, y1 = px.max(axis=0)
+    side = max(x1 - x0, y1 - y0)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    x0, x1 = int(max(0, cx - side / 2)), int(min(camera.width, cx + side / 2))
+    y0, y1 = int(max(0, cy - side / 2)), int(min(camera.height, cy + side / 2))
+    return x0, y0, x1, y1
+
+
+def crop(image: np.ndarray, roi: tuple[int, int, int, int], size: int) -> np.ndarray:
+    """The ROI of a BGR image, resized to ``size x size``."""
+    x0, y0, x1, y1 = roi
+    return cv2.resize(image[y0:y1, x0:x1], (size, size), interpolation=cv2.INTER_AREA)
+
+
+def cells(n_stages: int, mode: str) -> dict[int, list[int]]:
+    """Model id -> the stages it classifies: one model (id 0) over all, or per stage k its k-1, k, k+1."""
+    if mode == "single":
+        return {0: list(range(1, n_stages + 1))}
+    return {k: [s for s in (k - 1, k, k + 1) if 1 <= s <= n_stages] for k in range(1, n_stages + 1)}
+
+
+@dataclass
+class Sample:
+    """One training image: which session, view and frame, and its stage."""
+
+    session: str
+    view: str
+    frame: int
+    stage: int
+
+
+def session_samples(session_path: Path, stride: int) -> list[Sample]:
+    """Labelled frames of a session: every ``stride``-th frame of every colour stream, stage from the
+    simulator's truth (``ground_truth/<view>.stage.npy``)."""
+    gt = Path(session_path) / "ground_truth"
+    session = open_session(session_path)
+    out = []
+    for name, info in session.streams.items():
+        if info.spec.kind != "colour":
+            continue
+        path = gt / f"{name}.stage.npy"
+        if not path.is_file():
+            raise AsmcheckError(path, "missing: stage labels come from the simulator's ground truth")
+        stages = np.load(path)
+        out += [Sample(str(session_path), name, int(i), int(stages[i])) for i in range(0, min(len(stages), session.frame_count(name)), stride)]
+    return out
+
+
+def write_images(samples: Sequence[Sample], folder: Path, size: int, procedure: Procedure) -> None:
+    """Crop every sample's fixture ROI into ``folder/stage<k>/...png``."""
+    by_stream: dict[tuple[str, str], list[Sample]] = {}
+    for s in samples:
+        by_stream.setdefault((s.session, s.view), []).append(s)
+    for (session_path, view), items in by_stream.items():
+        session = open_session(session_path)
+        rig = session.rig()
+        roi = fixture_roi(rig[session.streams[view].spec.camera], procedure)
+        wanted = {s.frame: s for s in items}
+        for i, frame in enumerate(session.frames(view, 0, max(wanted) + 1)):
+            s = wanted.get(i)
+            if s is None:
+                continue
+            d = folder / f"stage{s.stage}"
+            d.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(d / f"{Path(session_path).name}_{view}_{i:06d}.png"), crop(frame, roi, size))
+
+
+def _ultralytics_env(config_dir: Path) -> None:
+    """Offline settings: no network probes, and a font where ultralytics looks for Arial.ttf."""
+    os.environ["YOLO_OFFLINE"] = "1"
+    os.environ["YOLO_CONFIG_DIR"] = str(config_dir)
+    font = config_dir / "Ultralytics" / "Arial.ttf"
+    if not font.exists():
+        import matplotlib
+
+        font.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf", font)
+
+
+def train_stage_models(
+    sessions: Sequence[Path],
+    out: Path,
+    procedure: Procedure,
+    mode: str = "group",
+    val_sessions: int = 1,
+    epochs: int = 15,
+    imgsz: int = 96,
+    stride: int = 3,
+    batch: int = 32,
+    weights: Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
+
+    The last ``val_sessions`` sessions are the validation set.
+    """
+    if mode not in MODES:
+        raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
+    if imgsz < 64:
+        raise AsmcheckError(None, f"--imgsz {imgsz}: at least 64 (ultralytics' BatchNorm needs it for small final batches)")
+    if len(sessions) <= val_sessions:
+        raise AsmcheckError(None, f"need more than {val_sessions} session(s): the last {val_sessions} validate, the others train")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
+    n_stages = len(procedure.stages)
+    plan = cells(n_stages, mode)
+    train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride)]
+    val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride)]
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = {
+        "task": "classify",
+        "mode": mode,
+        "imgsz": imgsz,
+        "stages": n_stages,
+        "base": "yolov8n-cls.yaml",
+        "cells": {},
+        "sessions": [str(s) for s in sessions],
+    }
+    with tempfile.TemporaryDirectory(prefix="asmcheck-stages-") as tmp:
+        tmp = Path(tmp)
+        _ultralytics_env(tmp / "config")
+        write_images(train_s, tmp / "all" / "train", imgsz, procedure)
+        write_images(val_s, tmp / "all" / "val", imgsz, procedure)
+        from ultralytics import YOLO
+
+        for done, (cell, stages) in enumerate(plan.items()):
+            data = tmp / f"cell{cell}"
+            for split in ("train", "val"):
+                for st in stages:
+                    src = tmp / "all" / split / f"stage{st}"
+                    dst = data / split / f"stage{st}"
+                    dst.mkdir(parents=True, exist_ok=True)
+                    if src.is_dir():
+                        for f in src.iterdir():
+                            os.link(f, dst / f.name)
+            counts = {st: len(list((data / "train" / f"stage{st}").iterdir())) for st in stages}
+            if min(counts.values()) == 0:
+                raise AsmcheckError(
+                    None, f"cell {cell}: no training images of stage(s) {[s for s, n in counts.items() if n == 0]}; add sessions that show them"
+                )
+            model = YOLO(str(weights) if weights is not None else "yolov8n-cls.yaml")
+            t0 = time.perf_counter()
+            result = model.train(
+                data=str(data), epochs=epochs, imgsz=imgsz, batch=batch, device="cpu", amp=False, workers=0, project=str(tmp / "runs"), name=f"cell{cell}",
+                exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=0, deterministic=True,
+            )  # fmt: skip
+            seconds = time.perf_counter() - t0
+            import torch
+
+            classes = [int(model.model.names[i].removeprefix("stage")) for i in range(len(model.model.names))]
+            torch.save(model.model.float().state_dict(), out / f"model_{cell}.pt")
+            manifest["cells"][str(cell)] = {
+                "stages": stages,
+                "classes": classes,
+                "file": f"model_{cell}.pt",
+                "train_images": counts,
+                "val_top1": float(getattr(result, "top1", float("nan"))),
+                "train_seconds": seconds,
+                "seconds_per_epoch": seconds / epochs,
+            }
+            if progress is not None:
+                progress(done + 1, len(plan))
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+    return manifest
+
+
+class StageModels:
+    """A trained single model or group, loaded for batched prediction."""
+
+    def __init__(self, folder: Path) -> None:
+        import torch
+        from ultralytics.nn.tasks import ClassificationModel
+
+        folder = Path(folder)
+        path = folder / MANIFEST
+        try:
+            self.manifest = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise AsmcheckError(path, "missing: not a folder written by `asmcheck train stages`") from None
+        self.imgsz = int(self.manifest["imgsz"])
+        self.mode = self.manifest["mode"]
+        self.models: dict[int, tuple[object, list[int]]] = {}
+        for cell, info in self.manifest["cells"].items():
+            net = ClassificationModel(self.manifest["base"], nc=len(info["classes"]), verbose=False)
+            state = torch.load(folder / info["file"], map_location="cpu", weights_only=True)
+            net.load_state_dict(state)
+            net.eval()
+            self.models[int(cell)] = (net, info["classes"])
+
+    def predict(self, cell: int, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Classify ``(N, S, S, 3)`` BGR uint8 crops with one cell's model: stage ``(N,)`` and confidence ``(N,)``."""
+        import torch
+
+        net, classes = self.models[cell]
+        x = torch.from_numpy(np.ascontiguousarray(images[..., ::-1].transpose(0, 3, 1, 2))).float() / 255.0
+        with torch.no_grad():
+            probs = net(x)[0].numpy()
+        best = probs.argmax(axis=1)
+        return np.array(classes)[best], probs[np.arange(len(best)), best]
+
+
+def roi_for_rig(rig: Rig, procedure: Procedure) -> dict[str, tuple[int, int, int, int]]:
+    """The fixture ROI of every camera."""
+    return {c.name: fixture_roi(c, procedure) for c in rig}

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from analysis import depth, keypoints2d, keypoints3d, sync
+from analysis import depth, keypoints2d, keypoints3d, stages, sync
 from analysis.context import StepContext
 from recorder.config import Procedure, load_procedure
 from recorder.errors import ConfigError
@@ -48,6 +48,9 @@ class Step:
         The step itself; returns summary lines for the terminal.
     version
         Bumped when the step's algorithm changes, so old outputs are recomputed.
+    optional
+        Function from the procedure to a reason the step cannot run (e.g. no trained models), or
+        ``None``; a step with a reason is reported as skipped, with that reason, and writes nothing.
     """
 
     name: str
@@ -57,6 +60,7 @@ class Step:
     settings: Callable[[Procedure], dict[str, Any]]
     run: Callable[[StepContext], list[str]]
     version: int = 1
+    optional: Callable[[Procedure], str | None] = lambda proc: None
 
 
 def _sync_inputs(session: Session) -> list[Path]:
@@ -65,6 +69,13 @@ def _sync_inputs(session: Session) -> list[Path]:
 
 def _analysis(*names: str) -> Callable[[Session], list[Path]]:
     return lambda session: [session.path / "calibration.json", *(session.analysis_dir / n for n in names)]
+
+
+def _stage_settings(proc: Procedure) -> dict[str, Any]:
+    """The stage settings plus the size and time of every model file (retrained models rerun the step)."""
+    folder = proc.settings.stages.models
+    files = sorted(Path(folder).glob("*")) if folder else []
+    return {**asdict(proc.settings.stages), "model_files": {f.name: [f.stat().st_size, f.stat().st_mtime_ns] for f in files}}
 
 
 def _colour_streams(session: Session) -> list[Path]:
@@ -115,6 +126,15 @@ STEPS: tuple[Step, ...] = (
         inputs=_analysis(keypoints3d.RAW),
         settings=lambda proc: asdict(proc.settings.smoothing),
         run=keypoints3d.run_smoothing,
+    ),
+    Step(
+        name="stages",
+        help="assembly stage per frame set: YOLO group (or single) on every view's fixture crop, consensus, N_stable",
+        outputs=(stages.OUTPUT, stages.TRANSITIONS),
+        inputs=lambda s: [*_analysis(sync.OUTPUT)(s), *_colour_streams(s)],
+        settings=_stage_settings,
+        run=stages.run,
+        optional=lambda proc: None if proc.settings.stages.models else "no stage models (settings.stages.models; train them with `asmcheck train stages`)",
     ),
 )
 
@@ -252,6 +272,12 @@ def run_pipeline(
     outcomes = []
     start_index = names.index(from_step) if from_step is not None else len(names)
     for i, step in enumerate(steps):
+        absent = step.optional(procedure)
+        if absent is not None:
+            outcome = StepOutcome(step.name, "skipped", absent)
+            reporter.step_finished(step, outcome)
+            outcomes.append(outcome)
+            continue
         if force:
             reason: str | None = "forced"
         elif i >= start_index:

@@ -155,7 +155,7 @@ class _RichReporter:
             self.progress.update(self.tasks[step.name], completed=task.total or 1, total=task.total or 1)
             self.progress.stop()
         if outcome.status == "skipped":
-            typer.echo(f"{step.name}: up to date, skipped")
+            typer.echo(f"{step.name}: skipped ({outcome.reason})" if outcome.reason != "up to date" else f"{step.name}: up to date, skipped")
         else:
             typer.echo(f"{step.name}: done in {outcome.seconds:.2f} s ({outcome.reason})")
             for line in outcome.lines:
@@ -441,6 +441,30 @@ def train_stages(
     for cell, info in manifest["cells"].items():
         typer.echo(f"  model {cell}: stages {info['stages']}, val top-1 {info['val_top1']:.3f}, {info['seconds_per_epoch']:.1f} s/epoch")
     typer.echo(f"wrote {out}")
+
+
+eval_app = typer.Typer(help="Evaluate trained models on held-out sessions.", no_args_is_help=True)
+app.add_typer(eval_app, name="eval")
+
+
+@eval_app.command("stages")
+def eval_stages(
+    models: Annotated[list[Path], typer.Option("--models", help="Folder(s) written by `asmcheck train stages` (several: compared side by side).")],
+    sessions: Annotated[list[Path], typer.Option("--sessions", help="Held-out simulated sessions (not used for training).")],
+    procedure: ProcedureOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """Per-stage precision and recall, confusion, timeline accuracy and transition delays on held-out sessions."""
+    from analysis.stage_eval import eval_lines, evaluate_session, summarise
+    from analysis.stage_models import StageModels
+    from recorder.config import load_procedure
+
+    proc = load_procedure(procedure, settings or ())
+    for folder in models:
+        sm = StageModels(folder)
+        results = [evaluate_session(sm, s, proc, proc.settings.stages) for s in sessions]
+        for line in eval_lines(f"{folder} ({sm.mode})", summarise(results, len(proc.stages))):
+            typer.echo(line)
 
 
 bench_app = typer.Typer(help="Benchmarks: speed and accuracy, each against the obvious alternative, in one run.", no_args_is_help=True)

@@ -86,6 +86,8 @@ class StageSettings:
 
     n_stable: int = _setting(10, "consecutive frame sets of a non-central consensus before a transition (thesis: 10)", min=1)
     consensus: Literal["all", "majority"] = _setting("all", "how many views must agree: all (thesis) or a majority")
+    models: str = _setting("", "folder written by `asmcheck train stages` (relative paths: to the working directory); empty: no stage step")
+    every: int = _setting(1, "run the stage models on every n-th frame set (the state holds in between)", min=1)
 
 
 @dataclass(frozen=True)

@@ -50,3 +50,36 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64)
     with pytest.raises(AsmcheckError, match="need more than 1 session"):
         train_stage_models(tiny_sessions[:1], tmp_path / "x", proc)
+
+
+def test_consensus_and_state_machine() -> None:
+    from analysis.stages import consensus, run_state_machine
+
+    pred = np.ma.array([[1, 2, 2, 2], [1, 2, 3, 2], [1, 2, 2, 2]], mask=[[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]])
+    assert consensus(pred, "all").tolist() == [1, 2, None, None]
+    assert consensus(pred, "majority").tolist() == [1, 2, 2, 2]
+    seq = np.ma.array([1] * 5 + [2] * 12 + [1] * 3 + [2] * 10 + [3] * 9 + [1] * 20)
+    tl = run_state_machine(lambda k: seq, len(seq), 10, "group")
+    # 12 x stage 2 moves forward; 3 x 1 and 9 x 3 are too short; the final 20 x 1 move back (rework)
+    assert [(t["from"], t["to"], t["set_index"]) for t in tl.transitions] == [(1, 2, 14), (2, 1, 48)]
+    tl = run_state_machine(lambda k: seq, len(seq), 3, "group")
+    assert [(t["from"], t["to"]) for t in tl.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3)]  # 3 -> 1 is no neighbour: ignored
+    assert tl.transitions[1]["kind"] == "backward (rework)"
+    single = run_state_machine(lambda k: seq, len(seq), 3, "single")
+    assert [(t["from"], t["to"]) for t in single.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3), (3, 1)]
+
+
+def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
+    from analysis.pipeline import STEPS, run_pipeline
+    from analysis.stage_eval import evaluate_session, summarise
+    from analysis.stages import read_stages
+
+    proc = load_procedure()
+    train_stage_models(tiny_sessions, tmp_path / "single", proc, mode="single", epochs=1, imgsz=64, stride=2, batch=16)
+    steps = [s for s in STEPS if s.name in ("sync", "stages")]
+    out = run_pipeline(tiny_sessions[1], steps=steps, overrides=[f'settings.stages.models="{tmp_path / "single"}"'])
+    assert [o.status for o in out] == ["ran", "ran"]
+    table = read_stages(tiny_sessions[1] / "analysis" / "stages.parquet")
+    assert {"pred.kinect", "conf.left", "consensus", "active"} <= set(table)
+    s = summarise([evaluate_session(StageModels(tmp_path / "single"), tiny_sessions[1], proc, proc.settings.stages)], 6)
+    assert 0.0 <= s["timeline_accuracy"] <= 1.0 and np.array(s["confusion"]).sum() > 0

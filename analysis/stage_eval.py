@@ -1,0 +1,124 @@
+"""Evaluation of stage models on held-out simulated sessions (``asmcheck eval stages``).
+
+Per session: every view's fixture crop at every frame set; the truth is the simulator's stage of
+the reference stream's frame. Reported: per-stage precision and recall and the confusion matrix of
+per-view predictions (for a group, the cell centred on the true stage classifies), the stage
+timeline accuracy after consensus and the stability filter, and the delay of each true transition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from analysis.stage_models import StageModels, crop, fixture_roi
+from analysis.stages import consensus, run_state_machine
+from analysis.sync import match_frame_sets
+from recorder.config import Procedure, StageSettings
+from recorder.session import open_session
+
+
+@dataclass
+class SessionEval:
+    """One session's results."""
+
+    truth: np.ndarray  # (T,)
+    per_view: np.ndarray  # (V, T) prediction of the cell centred on the true stage (single: the model)
+    active: np.ndarray  # (T,)
+    transitions: list[dict]
+    true_changes: list[tuple[int, int]]  # (set index, new stage)
+
+
+def evaluate_session(models: StageModels, session_path: Path, procedure: Procedure, settings: StageSettings) -> SessionEval:
+    from recorder.sim.station import load_truth
+
+    session = open_session(session_path)
+    truth_all = load_truth(session_path)
+    rig = session.rig()
+    views = [n for n, i in session.streams.items() if i.spec.kind == "colour"]
+    sets = match_frame_sets({v: session.timestamps(v).host_time_ns for v in views}, {v: session.streams[v].spec.fps for v in views})
+    ref = sets.reference
+    T = len(sets)
+    truth = truth_all["arrays"][ref]["stage"][sets.frame_index[ref].data].astype(np.int64)
+    crops = np.zeros((len(views), T, models.imgsz, models.imgsz, 3), np.uint8)
+    present = np.zeros((len(views), T), bool)
+    for v, name in enumerate(views):
+        roi = fixture_roi(rig[session.streams[name].spec.camera], procedure)
+        idx = sets.frame_index[name]
+        want = {int(idx.data[t]): t for t in range(T) if not np.ma.getmaskarray(idx)[t]}
+        for i, frame in enumerate(session.frames(name, 0, max(want) + 1)):
+            t = want.get(i)
+            if t is not None:
+                crops[v, t] = crop(frame, roi, models.imgsz)
+                present[v, t] = True
+    preds = {}
+    for cell in models.models:
+        p = np.zeros((len(views), T), np.int64)
+        for v in range(len(views)):
+            p[v] = models.predict(cell, crops[v])[0]
+        preds[cell] = np.ma.array(p, mask=~present)
+    if models.mode == "single":
+        per_view = np.ma.getdata(preds[0])
+        timeline = run_state_machine(lambda k: consensus(preds[0], settings.consensus), T, settings.n_stable, "single")
+    else:
+        per_view = np.stack([np.ma.getdata(preds[int(truth[t])])[:, t] for t in range(T)], axis=1)
+        cons = {k: consensus(p, settings.consensus) for k, p in preds.items()}
+        timeline = run_state_machine(lambda k: cons[k], T, settings.n_stable, "group")
+    changes = [(int(t), int(truth[t])) for t in np.flatnonzero(np.diff(truth)) + 1]
+    return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes)
+
+
+def summarise(results: list[SessionEval], n_stages: int) -> dict:
+    """Precision, recall, confusion, timeline accuracy, transition delays over sessions."""
+    truth = np.concatenate([np.repeat(r.truth[None], r.per_view.shape[0], axis=0).ravel() for r in results])
+    pred = np.concatenate([r.per_view.ravel() for r in results])
+    conf = np.zeros((n_stages, n_stages), int)
+    np.add.at(conf, (truth - 1, np.clip(pred, 1, n_stages) - 1), 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        recall = np.diag(conf) / conf.sum(axis=1)
+        precision = np.diag(conf) / conf.sum(axis=0)
+    adjacent = sum(conf[i, j] for i in range(n_stages) for j in range(n_stages) if abs(i - j) == 1) / conf.sum()
+    active_ok = np.concatenate([r.active == r.truth for r in results])
+    delays, missed, false = [], 0, 0
+    for r in results:
+        for t, stage in r.true_changes:
+            hit = [tr["set_index"] for tr in r.transitions if tr["to"] == stage and tr["set_index"] >= t - 5]
+            if hit:
+                delays.append(min(hit) - t)
+            else:
+                missed += 1
+        false += max(0, len(r.transitions) - len(r.true_changes))
+    return {
+        "confusion": conf.tolist(),
+        "precision": precision.tolist(),
+        "recall": recall.tolist(),
+        "macro_precision": float(np.nanmean(precision)),
+        "macro_recall": float(np.nanmean(recall)),
+        "adjacent_confusion": float(adjacent),
+        "timeline_accuracy": float(active_ok.mean()),
+        "transition_delays": delays,
+        "missed_transitions": missed,
+        "extra_transitions": false,
+    }
+
+
+def eval_lines(name: str, s: dict) -> list[str]:
+    n = len(s["recall"])
+    lines = [
+        f"{name}: macro precision {s['macro_precision']:.3f}, macro recall {s['macro_recall']:.3f}, adjacent-stage confusion {s['adjacent_confusion']:.3f}"
+    ]
+    lines.append("  stage      " + "".join(f"{k + 1:>7}" for k in range(n)))
+    lines.append("  precision  " + "".join(f"{v:7.3f}" for v in s["precision"]))
+    lines.append("  recall     " + "".join(f"{v:7.3f}" for v in s["recall"]))
+    lines.append("  confusion (rows: truth, columns: predicted)")
+    for k, row in enumerate(s["confusion"]):
+        lines.append(f"    {k + 1}  " + "".join(f"{v:7d}" for v in row))
+    d = s["transition_delays"]
+    lines.append(
+        f"  transitions: {len(d)} detected, {s['missed_transitions']} missed, {s['extra_transitions']} extra; delay median "
+        f"{np.median(d) if d else float('nan'):.0f}, max {max(d) if d else float('nan')} frame sets"
+    )
+    lines.append(f"timeline accuracy: {s['timeline_accuracy']:.3f}")
+    return lines

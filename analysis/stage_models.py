@@ -222,7 +222,6 @@ class StageModels:
 
     def __init__(self, folder: Path) -> None:
         import torch
-
         from ultralytics.nn.tasks import ClassificationModel
 
         logging.getLogger("ultralytics").setLevel(logging.WARNING)  # it announces every model it builds (set after its import configures it)

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from analysis import depth, keypoints2d, keypoints3d, stages, sync
+from analysis import actions, depth, keypoints2d, keypoints3d, stages, sync
 from analysis.context import StepContext
 from recorder.config import Procedure, load_procedure
 from recorder.errors import ConfigError
@@ -135,6 +135,15 @@ STEPS: tuple[Step, ...] = (
         settings=_stage_settings,
         run=stages.run,
         optional=lambda proc: None if proc.settings.stages.models else "no stage models (settings.stages.models; train them with `asmcheck train stages`)",
+    ),
+    Step(
+        name="actions",
+        help="actions between stage transitions, starting when the hand enters the action's work area",
+        outputs=(actions.OUTPUT,),
+        inputs=_analysis(stages.OUTPUT, stages.TRANSITIONS, keypoints3d.OUTPUT),
+        settings=lambda proc: {"actions": [asdict(a) for a in proc.actions], "areas": [asdict(a) for a in proc.areas]},
+        run=actions.run,
+        optional=lambda proc: None if proc.settings.stages.models else "needs the stages step",
     ),
 )
 

@@ -408,8 +408,11 @@ app.add_typer(train_app, name="train")
 
 @train_app.command("stages")
 def train_stages(
-    sessions: Annotated[list[Path], typer.Option("--sessions", help="Sessions with stage labels (simulator truth); the last --val of them validate.")],
+    sessions: Annotated[
+        list[Path], typer.Option("--sessions", help="Sessions with stage labels (simulator truth): --sessions S [S ...]; the last --val of them validate.")
+    ],
     out: Annotated[Path, typer.Option(help="New folder for the models and manifest.json.")],
+    more: Annotated[list[Path] | None, typer.Argument(help="More sessions (what follows --sessions S).", show_default=False)] = None,
     mode: Annotated[str, typer.Option(help="group (one model per stage over k-1, k, k+1: the thesis's YOLO group) or single.")] = "group",
     epochs: Annotated[int, typer.Option(help="Training epochs per model.")] = 15,
     imgsz: Annotated[int, typer.Option(help="Square input size of the fixture crops, px.")] = 96,
@@ -427,7 +430,7 @@ def train_stages(
     with _progress_bar("train") as bar:
         task = bar.add_task("train", total=None)
         manifest = train_stage_models(
-            sessions,
+            [*sessions, *(more or [])],
             out,
             load_procedure(procedure),
             mode,
@@ -450,7 +453,8 @@ app.add_typer(eval_app, name="eval")
 @eval_app.command("stages")
 def eval_stages(
     models: Annotated[list[Path], typer.Option("--models", help="Folder(s) written by `asmcheck train stages` (several: compared side by side).")],
-    sessions: Annotated[list[Path], typer.Option("--sessions", help="Held-out simulated sessions (not used for training).")],
+    sessions: Annotated[list[Path], typer.Option("--sessions", help="Held-out simulated sessions (not used for training): --sessions S [S ...].")],
+    more: Annotated[list[Path] | None, typer.Argument(help="More sessions (what follows --sessions S).", show_default=False)] = None,
     procedure: ProcedureOpt = None,
     settings: SetOpt = None,
 ) -> None:
@@ -462,7 +466,7 @@ def eval_stages(
     proc = load_procedure(procedure, settings or ())
     for folder in models:
         sm = StageModels(folder)
-        results = [evaluate_session(sm, s, proc, proc.settings.stages) for s in sessions]
+        results = [evaluate_session(sm, s, proc, proc.settings.stages) for s in [*sessions, *(more or [])]]
         for line in eval_lines(f"{folder} ({sm.mode})", summarise(results, len(proc.stages))):
             typer.echo(line)
 

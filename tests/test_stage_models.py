@@ -83,3 +83,28 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     assert {"pred.kinect", "conf.left", "consensus", "active"} <= set(table)
     s = summarise([evaluate_session(StageModels(tmp_path / "single"), tiny_sessions[1], proc, proc.settings.stages)], 6)
     assert 0.0 <= s["timeline_accuracy"] <= 1.0 and np.array(s["confusion"]).sum() > 0
+
+
+def test_actions_from_transitions_and_the_hand() -> None:
+    from analysis.actions import in_area, segment_actions
+
+    proc = load_procedure()
+    T = 200
+    time_ns = np.arange(T) * 33_333_333
+    palm = np.full((T, 3), np.nan)
+    area2 = np.array(proc.area(2).center_m) - [0.0, 0.0, 0.08]  # 8 cm above bin 2
+    palm[60:70] = area2
+    assert in_area(palm[60:61], proc.area(2)).all() and not in_area(palm[:1], proc.area(2)).any()
+    transitions = [
+        {"set_index": 50, "from": 1, "to": 2},
+        {"set_index": 90, "from": 2, "to": 3},
+        {"set_index": 120, "from": 3, "to": 2},  # rework: the part is taken out again
+        {"set_index": 150, "from": 2, "to": 3},
+    ]
+    result = segment_actions(proc, transitions, palm, time_ns)
+    acts = result["actions"]
+    assert [(a["action"], a["start_set"], a["end_set"]) for a in acts] == [(1, 0, 50), (2, 60, 90), (2, 120, 150)]
+    assert acts[1]["start_from"] == "hand entered area 2" and acts[0]["start_from"] == "end of previous action"
+    assert acts[2]["flags"] == ["repeated"]
+    assert result["missing"] == [3, 4, 5]
+    assert any("went back 3 -> 2" in f for f in result["flags"]) and any("action 5 never completed" in f for f in result["flags"])

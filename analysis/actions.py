@@ -1,0 +1,116 @@
+"""Actions step: cut the session into the actions between stages (thesis 5.3).
+
+Action k (taking the workpiece from stage k to k + 1) ends at the confirmed transition to stage
+k + 1 and starts when the hand enters work area k (the right hand's palm centre inside the area's
+box, grown by a margin and extended upwards), searched after the previous action's end; if the
+hand is never seen there, it starts at the previous action's end (flagged). Flags: ``repeated``
+(an action completed again after a backward transition, i.e. rework), ``missing`` (never
+completed), ``out of order`` (completed before the action before it). Output
+``analysis/actions.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+
+from analysis.context import StepContext
+from analysis.keypoints3d import OUTPUT as KEYPOINTS
+from analysis.keypoints3d import read_keypoints3d
+from analysis.stages import OUTPUT as STAGES
+from analysis.stages import TRANSITIONS, read_stages
+from recorder.config import Procedure, WorkArea
+
+OUTPUT = "actions.json"
+PALM = [0, 5, 9, 13, 17]
+
+
+def in_area(points: np.ndarray, area: WorkArea, margin_m: float = 0.05, above_m: float = 0.25) -> np.ndarray:
+    """``(T, 3)`` world points (NaN allowed) -> ``(T,)`` bool: inside the area's box grown by
+    ``margin_m`` sideways and extended ``above_m`` upwards (world -z)."""
+    c = np.asarray(area.center_m)
+    h = np.asarray(area.size_m) / 2
+    lo = c - h - [margin_m, margin_m, above_m]
+    hi = c + h + [margin_m, margin_m, margin_m]
+    with np.errstate(invalid="ignore"):
+        return np.all((points >= lo) & (points <= hi), axis=1)
+
+
+def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndarray | None, time_ns: np.ndarray) -> dict:
+    """Actions from stage transitions and the hand's path.
+
+    Parameters
+    ----------
+    procedure
+        Actions and areas.
+    transitions
+        ``{"set_index", "from", "to"}`` in time order.
+    palm
+        ``(T, 3)`` palm centre in the world frame (NaN where unknown), or None.
+    time_ns
+        ``(T,)`` frame set times.
+    """
+    actions = []
+    completed: dict[int, int] = {}
+    prev_end = 0
+    flags = []
+    for tr in transitions:
+        if tr["to"] != tr["from"] + 1:
+            flags.append(f"stage went back {tr['from']} -> {tr['to']} at frame set {tr['set_index']} (rework)")
+            prev_end = tr["set_index"]  # the redone action starts after the part came out again
+            continue
+        k = tr["from"]  # action k takes stage k to k + 1
+        action = next((a for a in procedure.actions if a.from_stage == k), None)
+        if action is None:
+            continue
+        end = tr["set_index"]
+        start, how = prev_end, "end of previous action"
+        if palm is not None:
+            inside = in_area(palm[prev_end:end], procedure.area(action.area))
+            hits = np.flatnonzero(inside)
+            if hits.size:
+                start, how = prev_end + int(hits[0]), f"hand entered area {action.area}"
+        item_flags = []
+        if action.id in completed:
+            item_flags.append("repeated")
+        if any(a > action.id for a in completed):
+            item_flags.append("out of order")
+        completed[action.id] = end
+        actions.append(
+            {
+                "action": action.id,
+                "name": action.name,
+                "start_set": int(start),
+                "end_set": int(end),
+                "start_ns": int(time_ns[start]),
+                "end_ns": int(time_ns[end]),
+                "start_from": how,
+                "flags": item_flags,
+            }
+        )
+        prev_end = end
+    missing = [a.id for a in procedure.actions if a.id not in completed]
+    flags += [f"action {m} never completed" for m in missing]
+    flags += [f"action {a['action']} {f}" for a in actions for f in a["flags"]]
+    return {"actions": actions, "missing": missing, "flags": flags}
+
+
+def run(ctx: StepContext) -> list[str]:
+    """The pipeline step (see the module docstring)."""
+    stages = read_stages(ctx.analysis_dir / STAGES)
+    transitions = json.loads((ctx.analysis_dir / TRANSITIONS).read_text(encoding="utf-8"))["transitions"]
+    palm = None
+    kp_path = ctx.analysis_dir / KEYPOINTS
+    if kp_path.exists():
+        X = read_keypoints3d(kp_path)["X"]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # frame sets without a hand
+            palm = np.nanmean(X[:, PALM], axis=1)
+    result = segment_actions(ctx.procedure, transitions, palm, stages["time_ns"])
+    ctx.output(OUTPUT).write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    ctx.progress(1, 1)
+    lines = [f"{len(result['actions'])} actions: " + ", ".join(f"{a['action']} [{a['start_set']}, {a['end_set']}]" for a in result["actions"])]
+    lines += [f"  FLAG {f}" for f in result["flags"]]
+    return lines

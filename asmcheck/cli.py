@@ -176,7 +176,8 @@ def analyze(
     """Analyse a SESSION: run each step whose outputs are missing or out of date, writing SESSION/analysis/.
 
     Steps, in order: sync (frame sets by nearest host timestamp), keypoints2d (MediaPipe in every view), depth (Kinect depth at the
-    keypoints), keypoints3d (DLT + Levenberg-Marquardt fusion with depth), smooth (temporal filter).
+    keypoints), keypoints3d (DLT + Levenberg-Marquardt fusion with depth), smooth (temporal filter), stages (YOLO group on the
+    fixture crops; needs settings.stages.models), actions (actions between the stage transitions).
     """
     from analysis.pipeline import run_pipeline
 

@@ -63,7 +63,9 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
         per_view = np.ma.getdata(preds[0])
         timeline = run_state_machine(lambda k: consensus(preds[0], settings.consensus), T, settings.n_stable, "single")
     else:
-        per_view = np.stack([np.ma.getdata(preds[int(truth[t])])[:, t] for t in range(T)], axis=1)
+        cells = sorted(preds)
+        stacked = np.stack([np.ma.getdata(preds[k]) for k in cells])  # (cells, V, T)
+        per_view = stacked[np.searchsorted(cells, truth), :, np.arange(T)].T  # the cell centred on the true stage
         cons = {k: consensus(p, settings.consensus) for k, p in preds.items()}
         timeline = run_state_machine(lambda k: cons[k], T, settings.n_stable, "group")
     changes = [(int(t), int(truth[t])) for t in np.flatnonzero(np.diff(truth)) + 1]

@@ -41,6 +41,7 @@ SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", help="Override one setting, KEY=VALUE in TOML syntax, e.g. settings.fusion.depth_weight=0.3 (repeatable).", show_default=False),
 ]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output file (otherwise nothing is overwritten).")]
 RigOpt = Annotated[Path | None, typer.Option("--rig", help="Rig calibration JSON (default: the packaged default rig).", show_default=False)]
 
 
@@ -313,7 +314,7 @@ def calibrate_run(
     min_images: Annotated[int, typer.Option(help="Never drop a camera below this many images.")] = 8,
     blur_ratio: Annotated[float, typer.Option(help="Reject a board whose Laplacian variance is below this share of the camera's median.")] = 0.35,
     outlier_px: Annotated[float, typer.Option(help="Drop images whose reprojection RMS exceeds max(this, 3 x median).")] = 1.0,
-    force: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    force: ForceOpt = False,
 ) -> None:
     """Calibrate intrinsics and extrinsics from chessboard images; print and write a quality report."""
     import json
@@ -356,7 +357,7 @@ def calibrate_import(
         str | None, typer.Option(help="Image size WxH where the format does not store it (dat, OpenCV's stereo layout).", show_default=False)
     ] = None,
     world: WorldOpt = None,
-    force: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    force: ForceOpt = False,
 ) -> None:
     """Import a rig from another calibration format into asmcheck's rig JSON."""
     from recorder.rig import save_rig
@@ -386,7 +387,7 @@ def calibrate_export(
     fmt: Annotated[str, typer.Option("--format", help="anipose (aniposelib TOML) | opencv (YAML)")],
     out: Annotated[Path, typer.Option(help="File to write.")],
     unit_m: UnitOpt = None,
-    force: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    force: ForceOpt = False,
 ) -> None:
     """Export an asmcheck rig to another calibration format."""
     from recorder.rig import load_rig
@@ -514,7 +515,7 @@ def import_cmd(
 def export_cmd(
     session: SessionArg,
     csv: Annotated[Path, typer.Option("--csv", help="CSV file to write: one row per frame set, <joint>_x_m ... columns (smoothed 3D keypoints).")],
-    force: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
+    force: ForceOpt = False,
 ) -> None:
     """Export a session's 3D hand keypoints."""
     from analysis.keypoints3d import export_csv

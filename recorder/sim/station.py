@@ -159,7 +159,7 @@ def sensor_depth(view: ViewRenderer, layer: Layer, noise: np.ndarray, rng: np.ra
     valid &= ~(edge.astype(bool) | shadow.astype(bool))
     black = layer.obj == PART_ID0 + 5  # the screw absorbs the IR
     if black.any():
-        valid &= ~(black & (rng.random(black.shape) < 0.6))
+        valid[black] &= rng.random(int(black.sum())) >= 0.6
     out = z + noise * depth_sigma_mm(z)
     return np.where(valid, np.clip(np.rint(out), 1, 65535), 0).astype(np.uint16)
 

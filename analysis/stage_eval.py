@@ -3,7 +3,9 @@
 Per session: every view's fixture crop at every frame set; the truth is the simulator's stage of
 the reference stream's frame. Reported: per-stage precision and recall and the confusion matrix of
 per-view predictions (for a group, the cell centred on the true stage classifies), the stage
-timeline accuracy after consensus and the stability filter, and the delay of each true transition.
+timeline accuracy after consensus and the stability filter, and the delay of each true transition
+(signed, frame sets from the true change to the transition's dated onset; a transition farther than
+``DETECT_WINDOW`` is no detection, and every transition not matched to a true change is extra).
 """
 
 from __future__ import annotations
@@ -13,11 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.stage_models import StageModels, crop, fixture_roi
+from analysis.stage_models import StageModels, crop
 from analysis.stages import consensus, run_state_machine
 from analysis.sync import match_frame_sets
 from recorder.config import Procedure, StageSettings
 from recorder.session import open_session
+
+DETECT_WINDOW = 15  # a true transition counts as detected by a transition to its stage dated within this many frame sets
 
 
 @dataclass
@@ -45,7 +49,7 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
     crops = np.zeros((len(views), T, models.imgsz, models.imgsz, 3), np.uint8)
     present = np.zeros((len(views), T), bool)
     for v, name in enumerate(views):
-        roi = fixture_roi(rig[session.streams[name].spec.camera], procedure)
+        roi = models.roi(rig[session.streams[name].spec.camera], procedure)
         idx = sets.frame_index[name]
         want = {int(idx.data[t]): t for t in range(T) if not np.ma.getmaskarray(idx)[t]}
         for i, frame in enumerate(session.frames(name, 0, max(want) + 1)):
@@ -85,13 +89,17 @@ def summarise(results: list[SessionEval], n_stages: int) -> dict:
     active_ok = np.concatenate([r.active == r.truth for r in results])
     delays, missed, false = [], 0, 0
     for r in results:
+        used = set()
         for t, stage in r.true_changes:
-            hit = [tr["set_index"] for tr in r.transitions if tr["to"] == stage and tr["set_index"] >= t - 5]
-            if hit:
-                delays.append(min(hit) - t)
+            near = [(abs(tr["set_index"] - t), i) for i, tr in enumerate(r.transitions) if tr["to"] == stage and i not in used]
+            near = [x for x in near if x[0] <= DETECT_WINDOW]
+            if near:
+                i = min(near)[1]
+                used.add(i)
+                delays.append(r.transitions[i]["set_index"] - t)
             else:
                 missed += 1
-        false += max(0, len(r.transitions) - len(r.true_changes))
+        false += len(r.transitions) - len(used)
     return {
         "confusion": conf.tolist(),
         "precision": precision.tolist(),
@@ -119,8 +127,8 @@ def eval_lines(name: str, s: dict) -> list[str]:
         lines.append(f"    {k + 1}  " + "".join(f"{v:7d}" for v in row))
     d = s["transition_delays"]
     lines.append(
-        f"  transitions: {len(d)} detected, {s['missed_transitions']} missed, {s['extra_transitions']} extra; delay median "
-        f"{np.median(d) if d else float('nan'):.0f}, max {max(d) if d else float('nan')} frame sets"
+        f"  transitions: {len(d)} detected, {s['missed_transitions']} missed, {s['extra_transitions']} extra; delay (dated onset - truth) "
+        + (f"median {np.median(d):.0f}, from {min(d)} to {max(d)} frame sets" if d else "-")
     )
     lines.append(f"timeline accuracy: {s['timeline_accuracy']:.3f}")
     return lines

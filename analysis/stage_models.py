@@ -27,24 +27,33 @@ import numpy as np
 
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
-from recorder.rig import Camera, Rig, project
+from recorder.rig import Camera, project
 from recorder.session import open_session
 
 logger = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
 MODES = ("single", "group")
+# Augmentation for fixture crops. ultralytics' ImageNet defaults hurt here: its random resized crop
+# (half the area) and random erasing cut away the very part that tells two stages apart (a screw
+# is a few pixels), and RandAugment's colour operations blur the part colours. Kept: flips, mild
+# colour and brightness jitter (lighting varies between stations).
+AUGMENT = {"scale": 0.0, "erasing": 0.0, "auto_augment": None, "hsv_h": 0.01, "hsv_s": 0.3, "hsv_v": 0.3, "fliplr": 0.5}
 
 
-def fixture_roi(camera: Camera, procedure: Procedure, margin_m: float = 0.06) -> tuple[int, int, int, int]:
+ROI_MARGIN_M = 0.015  # fixture box grown by this much on every side
+ROI_HEIGHT_M = 0.10  # and upwards by this much (the assembled workpiece's height)
+
+
+def fixture_roi(camera: Camera, procedure: Procedure, margin_m: float = ROI_MARGIN_M, height_m: float = ROI_HEIGHT_M) -> tuple[int, int, int, int]:
     """Square pixel box ``(x0, y0, x1, y1)`` around the procedure's fixture (grown by ``margin_m``, and
-    upwards by the workpiece's height) as seen by ``camera``, clipped to the image."""
+    upwards by ``height_m``, the workpiece's height) as seen by ``camera``, clipped to the image."""
     if procedure.fixture is None:
         raise AsmcheckError(None, "the procedure has no [fixture]: the stage models need its position")
     c = np.array(procedure.fixture.center_m)
     h = np.array(procedure.fixture.size_m) / 2 + margin_m
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h + c
-    corners = np.vstack([corners, corners - [0.0, 0.0, 0.12]])  # the workpiece grows upwards (world -z)
+    corners = np.vstack([corners, corners - [0.0, 0.0, height_m]])  # the workpiece grows upwards (world -z)
     px = project(camera, corners)
     px = px[np.all(np.isfinite(px), axis=1)]
     if not len(px):
@@ -81,24 +90,70 @@ class Sample:
     stage: int
 
 
-def session_samples(session_path: Path, stride: int) -> list[Sample]:
-    """Labelled frames of a session: every ``stride``-th frame of every colour stream, stage from the
-    simulator's truth (``ground_truth/<view>.stage.npy``)."""
-    gt = Path(session_path) / "ground_truth"
+LABELS_FILE = "stage_labels.csv"  # SESSION/stage_labels.csv: start_s,end_s,stage (seconds from the session's first frame)
+
+
+def read_stage_labels(path: Path, n_stages: int) -> np.ndarray:
+    """An engineer's labelled time ranges: ``(R, 3)`` float rows ``start_s, end_s, stage``.
+
+    The CSV has the header ``start_s,end_s,stage``; times are seconds from the session's first frame
+    (the earliest host timestamp of any stream), ranges half-open ``[start, end)`` and not overlapping.
+    """
+    try:
+        lines = [ln.strip() for ln in Path(path).read_text(encoding="utf-8").splitlines() if ln.strip() and not ln.startswith("#")]
+    except (OSError, UnicodeDecodeError) as e:
+        raise AsmcheckError(path, f"cannot be read: {e}") from None
+    if not lines or [c.strip() for c in lines[0].split(",")] != ["start_s", "end_s", "stage"]:
+        raise AsmcheckError(path, "expected the header 'start_s,end_s,stage'")
+    rows = []
+    for i, line in enumerate(lines[1:], start=2):
+        try:
+            a, b, k = (c.strip() for c in line.split(","))
+            row = (float(a), float(b), int(k))
+        except ValueError:
+            raise AsmcheckError(path, f"row {i}: expected 'start_s,end_s,stage' (numbers), got {line!r}") from None
+        if not row[0] < row[1]:
+            raise AsmcheckError(path, f"row {i}: start_s must be before end_s")
+        if not 1 <= row[2] <= n_stages:
+            raise AsmcheckError(path, f"row {i}: stage {row[2]} is not one of the procedure's stages 1..{n_stages}")
+        rows.append(row)
+    out = np.array(sorted(rows), float).reshape(-1, 3)
+    if np.any(out[1:, 0] < out[:-1, 1]):
+        raise AsmcheckError(path, "time ranges overlap")
+    return out
+
+
+def session_samples(session_path: Path, stride: int, n_stages: int) -> list[Sample]:
+    """Labelled frames of a session: every ``stride``-th frame of every colour stream.
+
+    Labels come from ``SESSION/stage_labels.csv`` where an engineer wrote one (frames outside every
+    range are left out), else from the simulator's truth (``ground_truth/<view>.stage.npy``).
+    """
+    session_path = Path(session_path)
     session = open_session(session_path)
+    csv = session_path / LABELS_FILE
+    ranges = read_stage_labels(csv, n_stages) if csv.is_file() else None
+    t0 = min(int(session.timestamps(n).host_time_ns[0]) for n in session.streams if session.frame_count(n))
     out = []
     for name, info in session.streams.items():
         if info.spec.kind != "colour":
             continue
-        path = gt / f"{name}.stage.npy"
-        if not path.is_file():
-            raise AsmcheckError(path, "missing: stage labels come from the simulator's ground truth")
-        stages = np.load(path)
-        out += [Sample(str(session_path), name, int(i), int(stages[i])) for i in range(0, min(len(stages), session.frame_count(name)), stride)]
+        n = session.frame_count(name)
+        if ranges is not None:
+            t_s = (session.timestamps(name).host_time_ns - t0) / 1e9
+            row = np.searchsorted(ranges[:, 0], t_s, side="right") - 1
+            inside = (row >= 0) & (t_s < ranges[np.clip(row, 0, None), 1])
+            stages = np.where(inside, ranges[np.clip(row, 0, None), 2], 0).astype(int)
+        else:
+            path = session_path / "ground_truth" / f"{name}.stage.npy"
+            if not path.is_file():
+                raise AsmcheckError(session_path, f"has no stage labels: write {LABELS_FILE} (start_s,end_s,stage) or use a simulated session")
+            stages = np.load(path)
+        out += [Sample(str(session_path), name, int(i), int(stages[i])) for i in range(0, min(len(stages), n), stride) if stages[i] > 0]
     return out
 
 
-def write_images(samples: Sequence[Sample], folder: Path, size: int, procedure: Procedure) -> None:
+def write_images(samples: Sequence[Sample], folder: Path, size: int, procedure: Procedure, margin_m: float, height_m: float) -> None:
     """Crop every sample's fixture ROI into ``folder/stage<k>/...png``."""
     by_stream: dict[tuple[str, str], list[Sample]] = {}
     for s in samples:
@@ -106,7 +161,7 @@ def write_images(samples: Sequence[Sample], folder: Path, size: int, procedure: 
     for (session_path, view), items in by_stream.items():
         session = open_session(session_path)
         rig = session.rig()
-        roi = fixture_roi(rig[session.streams[view].spec.camera], procedure)
+        roi = fixture_roi(rig[session.streams[view].spec.camera], procedure, margin_m, height_m)
         wanted = {s.frame: s for s in items}
         for i, frame in enumerate(session.frames(view, 0, max(wanted) + 1)):
             s = wanted.get(i)
@@ -115,6 +170,16 @@ def write_images(samples: Sequence[Sample], folder: Path, size: int, procedure: 
             d = folder / f"stage{s.stage}"
             d.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(d / f"{Path(session_path).name}_{view}_{i:06d}.png"), crop(frame, roi, size))
+
+
+def _balance(split: Path, target: int) -> None:
+    """Oversample every class folder of ``split`` to ``target`` images (hard links, cycling through the
+    originals): the last stage is short in every session and would otherwise be learnt as its neighbour."""
+    for folder in split.iterdir():
+        files = sorted(folder.iterdir())
+        for i in range(target - len(files)):
+            f = files[i % len(files)]
+            os.link(f, folder / f"{f.stem}_dup{i}{f.suffix}")
 
 
 def _ultralytics_env(config_dir: Path) -> None:
@@ -135,11 +200,13 @@ def train_stage_models(
     procedure: Procedure,
     mode: str = "group",
     val_sessions: int = 1,
-    epochs: int = 15,
-    imgsz: int = 96,
+    epochs: int = 20,
+    imgsz: int = 128,
     stride: int = 3,
     batch: int = 32,
     weights: Path | None = None,
+    margin_m: float = ROI_MARGIN_M,
+    height_m: float = ROI_HEIGHT_M,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
@@ -157,8 +224,8 @@ def train_stage_models(
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
     n_stages = len(procedure.stages)
     plan = cells(n_stages, mode)
-    train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride)]
-    val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride)]
+    train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride, n_stages)]
+    val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride, n_stages)]
     out.mkdir(parents=True, exist_ok=True)
     manifest = {
         "task": "classify",
@@ -166,14 +233,16 @@ def train_stage_models(
         "imgsz": imgsz,
         "stages": n_stages,
         "base": "yolov8n-cls.yaml",
+        "roi": {"margin_m": margin_m, "height_m": height_m},
+        "augment": AUGMENT,
         "cells": {},
         "sessions": [str(s) for s in sessions],
     }
     with tempfile.TemporaryDirectory(prefix="asmcheck-stages-") as tmp:
         tmp = Path(tmp)
         _ultralytics_env(tmp / "config")
-        write_images(train_s, tmp / "all" / "train", imgsz, procedure)
-        write_images(val_s, tmp / "all" / "val", imgsz, procedure)
+        write_images(train_s, tmp / "all" / "train", imgsz, procedure, margin_m, height_m)
+        write_images(val_s, tmp / "all" / "val", imgsz, procedure, margin_m, height_m)
         from ultralytics import YOLO
 
         for done, (cell, stages) in enumerate(plan.items()):
@@ -191,11 +260,12 @@ def train_stage_models(
                 raise AsmcheckError(
                     None, f"cell {cell}: no training images of stage(s) {[s for s, n in counts.items() if n == 0]}; add sessions that show them"
                 )
+            _balance(data / "train", max(counts.values()))
             model = YOLO(str(weights) if weights is not None else "yolov8n-cls.yaml")
             t0 = time.perf_counter()
             result = model.train(
                 data=str(data), epochs=epochs, imgsz=imgsz, batch=batch, device="cpu", amp=False, workers=0, project=str(tmp / "runs"), name=f"cell{cell}",
-                exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=0, deterministic=True,
+                exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=0, deterministic=True, **AUGMENT,
             )  # fmt: skip
             seconds = time.perf_counter() - t0
             import torch
@@ -233,6 +303,10 @@ class StageModels:
         except FileNotFoundError:
             raise AsmcheckError(path, "missing: not a folder written by `asmcheck train stages`") from None
         self.imgsz = int(self.manifest["imgsz"])
+        if "roi" not in self.manifest:
+            raise AsmcheckError(path, "has no crop box ('roi'): written by an older asmcheck; train the models again")
+        self.margin_m = float(self.manifest["roi"]["margin_m"])
+        self.height_m = float(self.manifest["roi"]["height_m"])
         self.mode = self.manifest["mode"]
         self.models: dict[int, tuple[object, list[int]]] = {}
         for cell, info in self.manifest["cells"].items():
@@ -241,6 +315,10 @@ class StageModels:
             net.load_state_dict(state)
             net.eval()
             self.models[int(cell)] = (net, info["classes"])
+
+    def roi(self, camera: Camera, procedure: Procedure) -> tuple[int, int, int, int]:
+        """The crop box these models were trained on, for ``camera``."""
+        return fixture_roi(camera, procedure, self.margin_m, self.height_m)
 
     def predict(self, cell: int, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Classify ``(N, S, S, 3)`` BGR uint8 crops with one cell's model: stage ``(N,)`` and confidence ``(N,)``."""
@@ -252,8 +330,3 @@ class StageModels:
             probs = net(x)[0].numpy()
         best = probs.argmax(axis=1)
         return np.array(classes)[best], probs[np.arange(len(best)), best]
-
-
-def roi_for_rig(rig: Rig, procedure: Procedure) -> dict[str, tuple[int, int, int, int]]:
-    """The fixture ROI of every camera."""
-    return {c.name: fixture_roi(c, procedure) for c in rig}

@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analysis.context import StepContext
-from analysis.stage_models import StageModels, crop, fixture_roi
+from analysis.stage_models import StageModels, crop
 from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
 
@@ -61,7 +61,9 @@ def run_state_machine(consensus_of: Callable[[int], np.ma.MaskedArray], T: int, 
 
     ``consensus_of(k)`` is the ``(T,)`` consensus sequence of the model for active stage ``k``
     (the same sequence for every ``k`` in single mode). Only a consensus different from the active
-    stage counts; in group mode a cell knows only k - 1 and k + 1.
+    stage counts; in group mode a cell knows only k - 1 and k + 1. A transition is *confirmed* at
+    the ``n_stable``-th frame set of the run (``confirmed_index``: what a live view can know) and
+    dated from the run's first frame set (``set_index``: the active timeline changes there).
     """
     active = np.empty(T, np.int64)
     used = np.empty(T, np.int64)
@@ -80,7 +82,10 @@ def run_state_machine(consensus_of: Callable[[int], np.ma.MaskedArray], T: int, 
             run = run + 1 if c == run_stage else 1
             run_stage = c
             if run >= n_stable:
-                transitions.append({"set_index": t, "from": state, "to": c, "kind": "forward" if c > state else "backward (rework)"})
+                onset = t - run + 1
+                kind = "forward" if c > state else "backward (rework)"
+                transitions.append({"set_index": onset, "confirmed_index": t, "from": state, "to": c, "kind": kind})
+                active[onset:t] = c  # offline, the new stage is dated from the first frame set of its stable run
                 state, run_stage, run = c, None, 0
         active[t] = state
     return StageTimeline(active, used, cons, transitions)
@@ -96,7 +101,7 @@ def predict_views(ctx: StepContext, models: StageModels, sets, every: int) -> tu
     crops = np.zeros((len(views), len(chosen), models.imgsz, models.imgsz, 3), np.uint8)
     have = np.zeros((len(views), len(chosen)), bool)
     for v, name in enumerate(views):
-        roi = fixture_roi(rig[session.streams[name].spec.camera], ctx.procedure)
+        roi = models.roi(rig[session.streams[name].spec.camera], ctx.procedure)
         idx = sets.frame_index[name]
         want = {int(idx.data[t]): j for j, t in enumerate(chosen) if not np.ma.getmaskarray(idx)[t]}
         if not want:
@@ -151,6 +156,7 @@ def run(ctx: StepContext) -> list[str]:
     cons = timeline.consensus
     for tr in timeline.transitions:
         tr["time_ns"] = int(sets.time_ns[tr["set_index"]])
+        tr["confirmed_time_ns"] = int(sets.time_ns[tr["confirmed_index"]])
     cols = {"set_index": pa.array(np.arange(T)), "time_ns": pa.array(sets.time_ns)}
     for v, name in enumerate(views):
         cols[f"pred.{name}"] = pa.array(np.ma.getdata(per_view[v]), mask=np.ma.getmaskarray(per_view[v]))

@@ -178,11 +178,66 @@ def analyze(
 
     Steps, in order: sync (frame sets by nearest host timestamp), keypoints2d (MediaPipe in every view), depth (Kinect depth at the
     keypoints), keypoints3d (DLT + Levenberg-Marquardt fusion with depth), smooth (temporal filter), stages (YOLO group on the
-    fixture crops; needs settings.stages.models), actions (actions between the stage transitions).
+    fixture crops; needs settings.stages.models), actions (actions between the stage transitions), review (everything as one
+    Rerun recording, SESSION/analysis/review.rrd; open it with `asmcheck review SESSION`).
     """
-    from analysis.pipeline import run_pipeline
+    from analysis.pipeline import STEPS, run_pipeline
+    from review.build import STEP as REVIEW
 
-    run_pipeline(session, from_step=from_step, force=force, procedure_path=procedure, overrides=settings or (), reporter=_RichReporter(), hand_model=hand_model)
+    run_pipeline(
+        session,
+        steps=(*STEPS, REVIEW),
+        from_step=from_step,
+        force=force,
+        procedure_path=procedure,
+        overrides=settings or (),
+        reporter=_RichReporter(),
+        hand_model=hand_model,
+    )
+
+
+@app.command()
+def review(
+    session: SessionArg,
+    serve: Annotated[bool, typer.Option("--serve", help="Serve the web viewer (not the native one) and print its URL; Ctrl-C stops it.")] = False,
+    bind: Annotated[str, typer.Option(help="Address the web viewer and its data server listen on (loopback unless you ask).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Data (gRPC) port for --serve; 0 picks a free one.")] = 0,
+    web_port: Annotated[int, typer.Option(help="Web viewer (HTTP) port for --serve; 0 picks a free one.")] = 0,
+    save: Annotated[Path | None, typer.Option(help="Only write the recording to this .rrd file (nothing is opened).", show_default=False)] = None,
+    force: ForceOpt = False,
+    procedure: ProcedureOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """Open a SESSION's Rerun recording (SESSION/analysis/review.rrd, written first if missing or out of date).
+
+    The native viewer needs a display; `--serve` serves the web viewer on 127.0.0.1 and prints the URL to open; `--save PATH`
+    writes the recording elsewhere and opens nothing.
+    """
+    from analysis.pipeline import load_session_procedure, run_pipeline
+    from recorder.session import open_session
+    from review import viewer
+    from review.build import OUTPUT, STEP, write_review
+
+    if save is not None:
+        _refuse_overwrite(save, force)
+        sess = open_session(session)
+        tmp = save.with_name(f".{save.name}.incomplete")
+        summary = write_review(sess, load_session_procedure(sess, procedure, settings or ()), tmp)
+        tmp.replace(save)
+        typer.echo(f"wrote {save}: {save.stat().st_size / 1e6:.1f} MB; logged: {', '.join(summary.logged)}")
+        return
+    run_pipeline(session, steps=(STEP,), procedure_path=procedure, overrides=settings or (), reporter=_RichReporter())
+    rrd = Path(session) / "analysis" / OUTPUT
+    if not serve:
+        viewer.open_native(rrd)
+        typer.echo(f"opened {rrd} in the Rerun viewer")
+        return
+    server = viewer.serve(rrd, bind=bind, grpc_port=port, web_port=web_port)
+    typer.echo(f"serving {rrd} on {bind}\nopen {server.url}\n(Ctrl-C stops)")
+    try:
+        server.process.wait()
+    finally:
+        server.stop()
 
 
 def _defaults_to(command: str) -> type[TyperGroup]:
@@ -416,8 +471,8 @@ def train_stages(
     out: Annotated[Path, typer.Option(help="New folder for the models and manifest.json.")],
     more: Annotated[list[Path] | None, typer.Argument(help="More sessions (what follows --sessions S).", show_default=False)] = None,
     mode: Annotated[str, typer.Option(help="group (one model per stage over k-1, k, k+1: the thesis's YOLO group) or single.")] = "group",
-    epochs: Annotated[int, typer.Option(help="Training epochs per model.")] = 15,
-    imgsz: Annotated[int, typer.Option(help="Square input size of the fixture crops, px.")] = 96,
+    epochs: Annotated[int, typer.Option(help="Training epochs per model.")] = 20,
+    imgsz: Annotated[int, typer.Option(help="Square input size of the fixture crops, px.")] = 128,
     stride: Annotated[int, typer.Option(help="Use every n-th frame of each view.")] = 3,
     val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
     weights: Annotated[

@@ -91,6 +91,18 @@ class StageSettings:
 
 
 @dataclass(frozen=True)
+class ReviewSettings:
+    """What the Rerun review recording (``analysis/review.rrd``) holds."""
+
+    video: Literal["h264", "jpeg"] = _setting("h264", "camera streams as H.264 video (every frame, small) or JPEG frames (decimated)")
+    crf: int = _setting(30, "H.264 constant rate factor (lower: better and larger)", min=0, max=51)
+    jpeg_every: int = _setting(3, "with video = jpeg: log every n-th frame set", min=1)
+    jpeg_quality: int = _setting(75, "with video = jpeg: JPEG quality", min=1, max=100)
+    depth_every: int = _setting(30, "log the Kinect depth as a point cloud every n-th frame set; 0: not at all", min=0)
+    depth_scale: int = _setting(4, "downscale the logged depth by this factor", min=1, max=16)
+
+
+@dataclass(frozen=True)
 class Settings:
     """Every tunable setting, grouped by analysis step."""
 
@@ -100,6 +112,7 @@ class Settings:
     fusion: FusionSettings = field(default_factory=FusionSettings)
     smoothing: SmoothingSettings = field(default_factory=SmoothingSettings)
     stages: StageSettings = field(default_factory=StageSettings)
+    review: ReviewSettings = field(default_factory=ReviewSettings)
 
 
 # --- the procedure ---------------------------------------------------------------------------

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.stage_models import StageModels, cells, crop, fixture_roi, session_samples, train_stage_models
+from analysis.stage_models import LABELS_FILE, StageModels, cells, crop, fixture_roi, session_samples, train_stage_models
 from recorder.config import load_procedure
 from recorder.errors import AsmcheckError
 from recorder.rig import default_rig, project
@@ -40,7 +40,7 @@ def tiny_sessions(tmp_path_factory) -> list[Path]:
 
 def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_path: Path) -> None:
     proc = load_procedure()
-    assert {s.stage for s in session_samples(tiny_sessions[0], 1)} == {1, 2, 3, 4, 5, 6}
+    assert {s.stage for s in session_samples(tiny_sessions[0], 1, 6)} == {1, 2, 3, 4, 5, 6}
     manifest = train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64, stride=2, batch=16)
     assert set(manifest["cells"]) == {"1", "2", "3", "4", "5", "6"} and manifest["cells"]["3"]["classes"] == [2, 3, 4]
     models = StageModels(tmp_path / "group")
@@ -61,7 +61,8 @@ def test_consensus_and_state_machine() -> None:
     seq = np.ma.array([1] * 5 + [2] * 12 + [1] * 3 + [2] * 10 + [3] * 9 + [1] * 20)
     tl = run_state_machine(lambda k: seq, len(seq), 10, "group")
     # 12 x stage 2 moves forward; 3 x 1 and 9 x 3 are too short; the final 20 x 1 move back (rework)
-    assert [(t["from"], t["to"], t["set_index"]) for t in tl.transitions] == [(1, 2, 14), (2, 1, 48)]
+    assert [(t["from"], t["to"], t["set_index"], t["confirmed_index"]) for t in tl.transitions] == [(1, 2, 5, 14), (2, 1, 39, 48)]
+    assert tl.active[4] == 1 and tl.active[5] == 2 and tl.active[38] == 2 and tl.active[39] == 1  # dated from each run's start
     tl = run_state_machine(lambda k: seq, len(seq), 3, "group")
     assert [(t["from"], t["to"]) for t in tl.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3)]  # 3 -> 1 is no neighbour: ignored
     assert tl.transitions[1]["kind"] == "backward (rework)"
@@ -83,6 +84,34 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     assert {"pred.kinect", "conf.left", "consensus", "active"} <= set(table)
     s = summarise([evaluate_session(StageModels(tmp_path / "single"), tiny_sessions[1], proc, proc.settings.stages)], 6)
     assert 0.0 <= s["timeline_accuracy"] <= 1.0 and np.array(s["confusion"]).sum() > 0
+
+
+def test_labels_from_an_engineers_csv(tiny_sessions, tmp_path: Path) -> None:
+    import shutil
+
+    session = tmp_path / "labelled"
+    shutil.copytree(tiny_sessions[0], session, ignore=shutil.ignore_patterns("ground_truth", "analysis"))
+    with pytest.raises(AsmcheckError, match="has no stage labels"):
+        session_samples(session, 1, 6)
+    (session / LABELS_FILE).write_text("start_s,end_s,stage\n0,2.0,1\n2.0,4.0,2\n", encoding="utf-8")
+    samples = session_samples(session, 1, 6)
+    assert {s.stage for s in samples} == {1, 2}
+    from recorder.session import open_session
+
+    sess = open_session(session)
+    t0 = min(sess.timestamps(n).host_time_ns[0] for n in sess.streams)
+    t_s = (sess.timestamps("kinect").host_time_ns - t0) / 1e9
+    kinect = {s.frame: s.stage for s in samples if s.view == "kinect"}
+    assert kinect == {i: 1 if t < 2.0 else 2 for i, t in enumerate(t_s) if t < 4.0}  # frames outside every range are left out
+    for text, message in [
+        ("start,end,stage\n", "expected the header"),
+        ("start_s,end_s,stage\n0,1,9\n", "stage 9 is not one of"),
+        ("start_s,end_s,stage\n0,2,1\n1,3,2\n", "overlap"),
+        ("start_s,end_s,stage\n0,x,1\n", "row 2"),
+    ]:
+        (session / LABELS_FILE).write_text(text, encoding="utf-8")
+        with pytest.raises(AsmcheckError, match=message):
+            session_samples(session, 1, 6)
 
 
 def test_actions_from_transitions_and_the_hand() -> None:

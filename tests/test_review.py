@@ -1,0 +1,182 @@
+"""The Rerun review recording: written by the pipeline, read back with Rerun's own reader, served on
+loopback and rendered by headless Chromium."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO
+
+from analysis.hand_model import resolve
+from analysis.keypoints3d import read_keypoints3d
+from analysis.stages import read_stages
+from recorder.errors import AsmcheckError, SessionError
+
+try:
+    resolve()
+    HAVE_MODEL = True
+except AsmcheckError:
+    HAVE_MODEL = False
+
+pytestmark = pytest.mark.skipif(not HAVE_MODEL, reason="MediaPipe hand model not provisioned (run `make setup`)")
+
+
+@pytest.fixture(scope="module")
+def analysed(tmp_path_factory) -> Path:
+    """A small simulated session analysed by every step, the review included (tiny stage model)."""
+    from analysis.pipeline import STEPS, run_pipeline
+    from analysis.stage_models import train_stage_models
+    from recorder.config import load_procedure
+    from recorder.sim.station import SimOptions, simulate_session
+    from review.build import STEP
+
+    root = tmp_path_factory.mktemp("review")
+    session = simulate_session(root / "s", SimOptions(seed=4, scale=0.35, fps=5.0)).path
+    train_stage_models([session, session], root / "models", load_procedure(), mode="single", epochs=1, imgsz=64, stride=2, batch=16)
+    overrides = ["settings.keypoints.detection_confidence=0.5", f'settings.stages.models="{root / "models"}"', "settings.review.depth_every=10"]
+    outcomes = run_pipeline(session, steps=(*STEPS, STEP), overrides=overrides)
+    assert [o.status for o in outcomes] == ["ran"] * len(outcomes) and outcomes[-1].name == "review"
+    return session
+
+
+def _store(path: Path):
+    from rerun.chunk import RrdReader
+
+    return RrdReader(str(path)).stream().collect()
+
+
+def _column(store, entity: str, component: str, index: str = "frame"):
+    table = store.reader(index=index, contents=entity).to_arrow_table()
+    return table.column(index).to_numpy(), table.column(f"{entity}:{component}").to_pylist()
+
+
+def test_recording_holds_the_session_and_its_analysis(analysed: Path) -> None:
+    from analysis.sync import read_frame_sets
+
+    store = _store(analysed / "analysis" / "review.rrd")
+    entities = {line.split()[0] for line in store.summary().splitlines() if line.startswith("/")}
+    for cam in ("kinect", "left", "right"):
+        assert {f"/world/cams/{cam}", f"/world/cams/{cam}/image", f"/world/cams/{cam}/keypoints"} <= entities
+    assert {"/world/hand/0", "/world/fixture", "/world/areas/1", "/world/cams/kinect_depth/depth", "/stages/active", "/stages/consensus", "/events"} <= entities
+    assert {"/stages/kinect", "/stages/left", "/stages/right"} <= entities
+
+    sets = read_frame_sets(analysed / "analysis" / "sync.parquet")
+    T = len(sets)
+    # every camera: one frame reference per frame set in which it has a frame
+    for cam in ("kinect", "left", "right"):
+        frames, refs = _column(store, f"/world/cams/{cam}/image", "VideoFrameReference:timestamp")
+        assert len(frames) == int((~np.ma.getmaskarray(sets.frame_index[cam])).sum()) and len(refs) == len(frames)
+    # the fused hand equals keypoints3d.parquet, frame set by frame set (NaN joints left out)
+    k = read_keypoints3d(analysed / "analysis" / "keypoints3d.parquet")
+    frames, positions = _column(store, "/world/hand/0", "Points3D:positions")
+    assert frames.tolist() == list(range(T))
+    logged = {int(f): np.array(p, float).reshape(-1, 3) for f, p in zip(frames, positions, strict=True)}
+    n_valid = 0
+    for t in range(T):
+        expected = k["X"][t][np.all(np.isfinite(k["X"][t]), axis=1)]
+        np.testing.assert_allclose(logged[t], expected, atol=1e-6)
+        n_valid += len(expected)
+    assert n_valid > 0
+    _, ids = _column(store, "/world/hand/0", "Points3D:keypoint_ids")
+    assert all(len(i) == len(p) for i, p in zip(ids, positions, strict=True))
+    # stage series equal stages.parquet
+    table = read_stages(analysed / "analysis" / "stages.parquet")
+    frames, values = _column(store, "/stages/active", "Scalars:scalars")
+    assert frames.tolist() == table["set_index"].tolist()
+    np.testing.assert_array_equal(np.array(values, float).ravel(), table["active"].astype(float))
+    frames, values = _column(store, "/stages/kinect", "Scalars:scalars")
+    pred = np.asarray(table["pred.kinect"], float)
+    np.testing.assert_array_equal(np.array(values, float).ravel(), pred[np.isfinite(pred)])
+    # the calibration: the Kinect's pinhole is its K
+    static = store.reader(index=None, contents="/world/cams/kinect").to_arrow_table()
+    K = np.array(static.column("/world/cams/kinect:Pinhole:image_from_camera").to_pylist()[0], float).reshape(3, 3).T
+    from recorder.session import open_session
+
+    np.testing.assert_allclose(K, open_session(analysed).rig()["kinect"].K, rtol=1e-6)
+
+
+def test_recording_has_the_blueprint_and_the_version_check(analysed: Path, tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    from review.viewer import check_rrd
+
+    rrd = analysed / "analysis" / "review.rrd"
+    assert len(RrdReader(str(rrd)).blueprints()) == 1
+    assert check_rrd(rrd) == "0.41.0"
+    other = tmp_path / "old.rrd"
+    data = bytearray(rrd.read_bytes())
+    data[5] = 20  # minor version byte: 0.20
+    other.write_bytes(bytes(data))
+    with pytest.raises(SessionError, match=r"written by Rerun 0\.20\.0, this asmcheck uses rerun-sdk 0\.41"):
+        check_rrd(other)
+    (tmp_path / "not.rrd").write_text("hello")
+    with pytest.raises(SessionError, match="not a Rerun recording"):
+        check_rrd(tmp_path / "not.rrd")
+
+
+def test_review_cli_save_and_no_overwrite(analysed: Path, tmp_path: Path) -> None:
+    def asm(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "asmcheck", *args], capture_output=True, text=True, cwd=REPO, timeout=600)
+
+    out = tmp_path / "copy.rrd"
+    r = asm("review", str(analysed), "--save", str(out), "--set", "settings.review.video=jpeg")
+    assert r.returncode == 0, r.stderr
+    assert "wrote" in r.stdout and out.stat().st_size > 0
+    before = out.read_bytes()
+    r = asm("review", str(analysed), "--save", str(out))
+    assert r.returncode == 2 and "already exists" in r.stderr and r.stderr.count("\n") == 1
+    assert out.read_bytes() == before
+    frames, blobs = _column(_store(out), "/world/cams/left/image", "EncodedImage:blob")
+    assert len(frames) > 0 and np.all(frames % 3 == 0)  # JPEG fallback: every 3rd frame set
+    assert np.array(blobs[0], np.uint8).ravel()[:2].tolist() == [0xFF, 0xD8]  # JPEG start-of-image
+    r = asm("review", str(tmp_path / "missing"))
+    assert r.returncode == 2 and "missing" in r.stderr
+
+
+def _listening(port: int) -> list[str]:
+    out = subprocess.run(["ss", "-ltnH"], capture_output=True, text=True).stdout
+    return [line.split()[3] for line in out.splitlines() if line.split()[3].endswith(f":{port}")]
+
+
+@pytest.mark.skipif(shutil.which("ss") is None, reason="`ss` (iproute2) not installed")
+def test_serve_binds_loopback_only(analysed: Path) -> None:
+    from review.viewer import serve
+
+    server = serve(analysed / "analysis" / "review.rrd")
+    try:
+        assert server.url.startswith(f"http://127.0.0.1:{server.web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{server.grpc_port}")
+        assert _listening(server.web_port) == [f"127.0.0.1:{server.web_port}"]
+        assert _listening(server.grpc_port) == [f"127.0.0.1:{server.grpc_port}"]
+    finally:
+        server.stop()
+    assert _listening(server.web_port) == [] and _listening(server.grpc_port) == []
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium not installed (.ci/run installs it)")
+def test_web_viewer_renders_in_headless_chromium(analysed: Path, tmp_path: Path) -> None:
+    sys.path.insert(0, str(REPO / "tools"))
+    from web_screenshot import screenshot
+
+    from review.viewer import serve
+
+    server = serve(analysed / "analysis" / "review.rrd")
+    png = tmp_path / "viewer.png"
+    try:
+        info = screenshot(server.url, png, wait_s=150, settle_s=15)
+    finally:
+        server.stop()
+    assert info["ready"], info
+    import cv2
+
+    image = cv2.imread(str(png))
+    assert image is not None and image.shape[:2] == (1000, 1600)
+    colours = np.unique(image.reshape(-1, 3) // 8, axis=0)
+    assert len(colours) > 200, "the viewer rendered (almost) nothing"  # a blank or error page has a handful of colours
+    keep = Path(REPO / "out" / "test-screenshots")
+    keep.mkdir(parents=True, exist_ok=True)
+    shutil.copy(png, keep / "review_viewer.png")

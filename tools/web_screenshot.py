@@ -1,0 +1,132 @@
+"""Screenshot a web page in headless Chromium over the DevTools protocol (for the Rerun web viewer).
+
+    python tools/web_screenshot.py URL OUT.png [--wait-s 150] [--settle-s 20] [--size 1600x1000]
+
+Chromium (Debian's ``chromium``) runs with SwiftShader for WebGL, bound to 127.0.0.1 for its
+debugging port, with a throw-away profile. The page is loaded, then the script waits until the
+page has a ``<canvas>`` and no loading text, lets it settle, and saves ``Page.captureScreenshot``
+(Playwright's screenshot can hang on the viewer's fonts; the protocol call does not).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def find_chromium() -> str | None:
+    """The Chromium executable, or None."""
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+class _Cdp:
+    def __init__(self, ws_url: str) -> None:
+        import websocket
+
+        self.ws = websocket.create_connection(ws_url, timeout=60, suppress_origin=True)
+        self.next_id = 0
+
+    def call(self, method: str, **params):
+        self.next_id += 1
+        self.ws.send(json.dumps({"id": self.next_id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(self.ws.recv())
+            if msg.get("id") == self.next_id:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return msg.get("result", {})
+
+
+READY_JS = """(() => {
+  const c = document.querySelector('canvas');
+  const text = document.body ? document.body.innerText : '';
+  return !!c && c.width > 100 && !/loading/i.test(text);
+})()"""
+
+
+def screenshot(url: str, out: Path, wait_s: float = 150.0, settle_s: float = 20.0, size: tuple[int, int] = (1600, 1000)) -> dict:
+    """Load ``url``, wait for the viewer, save a PNG; returns timings."""
+    chromium = find_chromium()
+    if chromium is None:
+        raise RuntimeError("no chromium found (Debian: apt-get install chromium)")
+    port = _free_port()
+    with tempfile.TemporaryDirectory(prefix="asmcheck-chromium-") as profile:
+        cmd = [
+            chromium, "--headless=new", "--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--ignore-gpu-blocklist",
+            f"--remote-debugging-port={port}", "--remote-debugging-address=127.0.0.1", f"--user-data-dir={profile}",
+            f"--window-size={size[0]},{size[1]}", "--no-first-run", "--disable-background-networking", "about:blank",
+        ]  # fmt: skip
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        t0 = time.monotonic()
+        try:
+            pages = None
+            while time.monotonic() - t0 < 60:
+                try:
+                    with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=2) as r:
+                        pages = [p for p in json.load(r) if p.get("type") == "page"]
+                    if pages:
+                        break
+                except OSError:
+                    time.sleep(0.5)
+            if not pages:
+                raise RuntimeError("chromium did not open its debugging port")
+            cdp = _Cdp(pages[0]["webSocketDebuggerUrl"])
+            cdp.call("Page.enable")
+            cdp.call("Emulation.setDeviceMetricsOverride", width=size[0], height=size[1], deviceScaleFactor=1, mobile=False)
+            cdp.call("Page.navigate", url=url)
+            t_nav = time.monotonic()
+            ready = False
+            while time.monotonic() - t_nav < wait_s:
+                res = cdp.call("Runtime.evaluate", expression=READY_JS, returnByValue=True)
+                if res.get("result", {}).get("value"):
+                    ready = True
+                    break
+                time.sleep(2)
+            t_ready = time.monotonic() - t_nav
+            time.sleep(settle_s)
+            shot = cdp.call("Page.captureScreenshot", format="png")
+            Path(out).write_bytes(base64.b64decode(shot["data"]))
+            return {"ready": ready, "ready_s": t_ready, "total_s": time.monotonic() - t0}
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("url")
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--wait-s", type=float, default=150.0)
+    ap.add_argument("--settle-s", type=float, default=20.0)
+    ap.add_argument("--size", default="1600x1000")
+    a = ap.parse_args()
+    w, h = (int(x) for x in a.size.split("x"))
+    info = screenshot(a.url, a.out, a.wait_s, a.settle_s, (w, h))
+    print(json.dumps(info))
+    return 0 if info["ready"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.stage_models import StageModels, crop
+from analysis.stage_models import StageModels
 from analysis.stages import consensus, run_state_machine
 from analysis.sync import match_frame_sets
 from recorder.config import Procedure, StageSettings
@@ -49,13 +49,13 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
     crops = np.zeros((len(views), T, models.imgsz, models.imgsz, 3), np.uint8)
     present = np.zeros((len(views), T), bool)
     for v, name in enumerate(views):
-        roi = models.roi(rig[session.streams[name].spec.camera], procedure)
+        camera = rig[session.streams[name].spec.camera]
         idx = sets.frame_index[name]
         want = {int(idx.data[t]): t for t in range(T) if not np.ma.getmaskarray(idx)[t]}
         for i, frame in enumerate(session.frames(name, 0, max(want) + 1)):
             t = want.get(i)
             if t is not None:
-                crops[v, t] = crop(frame, roi, models.imgsz)
+                crops[v, t] = models.prepare(frame, camera, procedure)
                 present[v, t] = True
     preds = {}
     for cell in models.models:

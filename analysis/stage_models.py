@@ -88,6 +88,7 @@ class Sample:
     view: str
     frame: int
     stage: int
+    box: tuple[float, float, float, float] | None = None  # workpiece x0, y0, x1, y1 px, where known (the simulator's truth)
 
 
 LABELS_FILE = "stage_labels.csv"  # SESSION/stage_labels.csv: start_s,end_s,stage (seconds from the session's first frame)
@@ -149,27 +150,81 @@ def session_samples(session_path: Path, stride: int, n_stages: int) -> list[Samp
             if not path.is_file():
                 raise AsmcheckError(session_path, f"has no stage labels: write {LABELS_FILE} (start_s,end_s,stage) or use a simulated session")
             stages = np.load(path)
-        out += [Sample(str(session_path), name, int(i), int(stages[i])) for i in range(0, min(len(stages), n), stride) if stages[i] > 0]
+        box_path = session_path / "ground_truth" / f"{name}.bbox.npy"
+        boxes = np.load(box_path) if box_path.is_file() else None
+        for i in range(0, min(len(stages), n), stride):
+            if stages[i] > 0:
+                box = None if boxes is None or not np.all(np.isfinite(boxes[i])) else tuple(float(v) for v in boxes[i])
+                out.append(Sample(str(session_path), name, int(i), int(stages[i]), box))
     return out
 
 
-def write_images(samples: Sequence[Sample], folder: Path, size: int, procedure: Procedure, margin_m: float, height_m: float) -> None:
-    """Crop every sample's fixture ROI into ``folder/stage<k>/...png``."""
+def letterbox(image: np.ndarray, size: int) -> np.ndarray:
+    """A BGR frame scaled so its long side is ``size`` and padded (grey 114, centred) to ``size x size``,
+    as ultralytics feeds detection models."""
+    h, w = image.shape[:2]
+    f = size / max(h, w)
+    nw, nh = max(1, round(w * f)), max(1, round(h * f))
+    out = np.full((size, size, 3), 114, np.uint8)
+    x0, y0 = (size - nw) // 2, (size - nh) // 2
+    out[y0 : y0 + nh, x0 : x0 + nw] = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    return out
+
+
+def write_images(
+    samples: Sequence[Sample], folder: Path, size: int, procedure: Procedure, margin_m: float, height_m: float, task: str = "classify"
+) -> list[tuple[Path, int, tuple[float, float, float, float] | None]]:
+    """Write every sample's model input: the fixture crop into ``folder/stage<k>/`` (classify), or the
+    whole frame, long side ``size``, into ``folder/`` (detect). Returns ``(file, stage, box)`` with the
+    box normalised ``cx, cy, w, h`` (detect, where known)."""
     by_stream: dict[tuple[str, str], list[Sample]] = {}
     for s in samples:
         by_stream.setdefault((s.session, s.view), []).append(s)
+    written = []
     for (session_path, view), items in by_stream.items():
         session = open_session(session_path)
-        rig = session.rig()
-        roi = fixture_roi(rig[session.streams[view].spec.camera], procedure, margin_m, height_m)
+        spec = session.streams[view].spec
+        roi = fixture_roi(session.rig()[spec.camera], procedure, margin_m, height_m)
         wanted = {s.frame: s for s in items}
         for i, frame in enumerate(session.frames(view, 0, max(wanted) + 1)):
             s = wanted.get(i)
             if s is None:
                 continue
-            d = folder / f"stage{s.stage}"
-            d.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(d / f"{Path(session_path).name}_{view}_{i:06d}.png"), crop(frame, roi, size))
+            name = f"{Path(session_path).name}_{view}_{i:06d}.png"
+            if task == "classify":
+                path = folder / f"stage{s.stage}" / name
+                path.parent.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(path), crop(frame, roi, size))
+                written.append((path, s.stage, None))
+                continue
+            f = size / max(spec.width, spec.height)
+            path = folder / name
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), cv2.resize(frame, (max(1, round(spec.width * f)), max(1, round(spec.height * f))), interpolation=cv2.INTER_AREA))
+            box = None
+            if s.box is not None:
+                x0, y0, x1, y1 = s.box
+                box = ((x0 + x1) / 2 / spec.width, (y0 + y1) / 2 / spec.height, (x1 - x0) / spec.width, (y1 - y0) / spec.height)
+            written.append((path, s.stage, box))
+    return written
+
+
+def _detection_cell(data: Path, cell_stages: list[int], written: dict[str, list]) -> Path:
+    """An ultralytics detection dataset for one cell (hard links + YOLO labels, class = index in the cell)."""
+    for split, items in written.items():
+        for path, stage, box in items:
+            if stage not in cell_stages:
+                continue
+            img = data / "images" / split / path.name
+            img.parent.mkdir(parents=True, exist_ok=True)
+            os.link(path, img)
+            label = data / "labels" / split / f"{path.stem}.txt"
+            label.parent.mkdir(parents=True, exist_ok=True)
+            label.write_text("" if box is None else f"{cell_stages.index(stage)} {box[0]:.6f} {box[1]:.6f} {box[2]:.6f} {box[3]:.6f}\n", encoding="utf-8")
+    yaml = data / "data.yaml"
+    names = "\n".join(f"  {i}: stage{st}" for i, st in enumerate(cell_stages))
+    yaml.write_text(f"path: {data}\ntrain: images/train\nval: images/val\nnames:\n{names}\n", encoding="utf-8")
+    return yaml
 
 
 def _balance(split: Path, target: int) -> None:
@@ -194,6 +249,9 @@ def _ultralytics_env(config_dir: Path) -> None:
         shutil.copy(Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf", font)
 
 
+TASKS = {"classify": "yolov8n-cls.yaml", "detect": "yolov8s.yaml"}  # ultralytics' packaged model configurations
+
+
 def train_stage_models(
     sessions: Sequence[Path],
     out: Path,
@@ -208,13 +266,20 @@ def train_stage_models(
     margin_m: float = ROI_MARGIN_M,
     height_m: float = ROI_HEIGHT_M,
     progress: Callable[[int, int], None] | None = None,
+    task: str = "classify",
+    device: str = "cpu",
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
-    The last ``val_sessions`` sessions are the validation set.
+    The last ``val_sessions`` sessions are the validation set. ``task`` ``classify`` trains
+    ``yolov8n-cls`` on fixture crops; ``detect`` trains ``yolov8s`` (the thesis's choice) on whole
+    frames with a box around the workpiece labelled with the stage (needs known boxes: simulated
+    sessions).
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
+    if task not in TASKS:
+        raise AsmcheckError(None, f"--task {task!r}: expected one of {', '.join(TASKS)}")
     if imgsz < 64:
         raise AsmcheckError(None, f"--imgsz {imgsz}: at least 64 (ultralytics' BatchNorm needs it for small final batches)")
     if len(sessions) <= val_sessions:
@@ -226,13 +291,15 @@ def train_stage_models(
     plan = cells(n_stages, mode)
     train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride, n_stages)]
     val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride, n_stages)]
+    if task == "detect" and not any(s.box is not None for s in train_s):
+        raise AsmcheckError(None, "--task detect needs workpiece boxes, which only simulated sessions have; use --task classify")
     out.mkdir(parents=True, exist_ok=True)
     manifest = {
-        "task": "classify",
+        "task": task,
         "mode": mode,
         "imgsz": imgsz,
         "stages": n_stages,
-        "base": "yolov8n-cls.yaml",
+        "base": TASKS[task],
         "roi": {"margin_m": margin_m, "height_m": height_m},
         "augment": AUGMENT,
         "cells": {},
@@ -241,43 +308,48 @@ def train_stage_models(
     with tempfile.TemporaryDirectory(prefix="asmcheck-stages-") as tmp:
         tmp = Path(tmp)
         _ultralytics_env(tmp / "config")
-        write_images(train_s, tmp / "all" / "train", imgsz, procedure, margin_m, height_m)
-        write_images(val_s, tmp / "all" / "val", imgsz, procedure, margin_m, height_m)
+        written = {
+            split: write_images(items, tmp / "all" / split, imgsz, procedure, margin_m, height_m, task) for split, items in (("train", train_s), ("val", val_s))
+        }
         from ultralytics import YOLO
 
         for done, (cell, stages) in enumerate(plan.items()):
             data = tmp / f"cell{cell}"
-            for split in ("train", "val"):
-                for st in stages:
-                    src = tmp / "all" / split / f"stage{st}"
-                    dst = data / split / f"stage{st}"
-                    dst.mkdir(parents=True, exist_ok=True)
-                    if src.is_dir():
-                        for f in src.iterdir():
-                            os.link(f, dst / f.name)
-            counts = {st: len(list((data / "train" / f"stage{st}").iterdir())) for st in stages}
+            counts = {st: sum(1 for _, stage, _ in written["train"] if stage == st) for st in stages}
             if min(counts.values()) == 0:
                 raise AsmcheckError(
                     None, f"cell {cell}: no training images of stage(s) {[s for s, n in counts.items() if n == 0]}; add sessions that show them"
                 )
-            _balance(data / "train", max(counts.values()))
-            model = YOLO(str(weights) if weights is not None else "yolov8n-cls.yaml")
+            if task == "classify":
+                for split in ("train", "val"):
+                    for st in stages:
+                        dst = data / split / f"stage{st}"
+                        dst.mkdir(parents=True, exist_ok=True)
+                        for f, stage, _ in written[split]:
+                            if stage == st:
+                                os.link(f, dst / f.name)
+                _balance(data / "train", max(counts.values()))
+                target = str(data)
+            else:
+                target = str(_detection_cell(data, stages, written))
+            model = YOLO(str(weights) if weights is not None else TASKS[task])
             t0 = time.perf_counter()
             result = model.train(
-                data=str(data), epochs=epochs, imgsz=imgsz, batch=batch, device="cpu", amp=False, workers=0, project=str(tmp / "runs"), name=f"cell{cell}",
-                exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=0, deterministic=True, **AUGMENT,
+                data=target, epochs=epochs, imgsz=imgsz, batch=batch, device=device, amp=device != "cpu", workers=0, project=str(tmp / "runs"),
+                name=f"cell{cell}", exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=0, deterministic=True, **AUGMENT,
             )  # fmt: skip
             seconds = time.perf_counter() - t0
             import torch
 
             classes = [int(model.model.names[i].removeprefix("stage")) for i in range(len(model.model.names))]
             torch.save(model.model.float().state_dict(), out / f"model_{cell}.pt")
+            metric = {"val_top1": float(getattr(result, "top1", float("nan")))} if task == "classify" else {"val_map50": float(result.box.map50)}
             manifest["cells"][str(cell)] = {
                 "stages": stages,
                 "classes": classes,
                 "file": f"model_{cell}.pt",
                 "train_images": counts,
-                "val_top1": float(getattr(result, "top1", float("nan"))),
+                **metric,
                 "train_seconds": seconds,
                 "seconds_per_epoch": seconds / epochs,
             }
@@ -288,11 +360,11 @@ def train_stage_models(
 
 
 class StageModels:
-    """A trained single model or group, loaded for batched prediction."""
+    """A trained single model or group, loaded for batched prediction (classification or detection)."""
 
     def __init__(self, folder: Path) -> None:
         import torch
-        from ultralytics.nn.tasks import ClassificationModel
+        from ultralytics.nn.tasks import ClassificationModel, DetectionModel
 
         logging.getLogger("ultralytics").setLevel(logging.WARNING)  # it announces every model it builds (set after its import configures it)
 
@@ -308,25 +380,43 @@ class StageModels:
         self.margin_m = float(self.manifest["roi"]["margin_m"])
         self.height_m = float(self.manifest["roi"]["height_m"])
         self.mode = self.manifest["mode"]
+        self.task = self.manifest["task"]
+        if self.task not in TASKS:
+            raise AsmcheckError(path, f"task {self.task!r}: expected one of {', '.join(TASKS)}")
+        build = ClassificationModel if self.task == "classify" else DetectionModel
         self.models: dict[int, tuple[object, list[int]]] = {}
         for cell, info in self.manifest["cells"].items():
-            net = ClassificationModel(self.manifest["base"], nc=len(info["classes"]), verbose=False)
+            net = build(self.manifest["base"], nc=len(info["classes"]), verbose=False)
             state = torch.load(folder / info["file"], map_location="cpu", weights_only=True)
             net.load_state_dict(state)
             net.eval()
             self.models[int(cell)] = (net, info["classes"])
 
     def roi(self, camera: Camera, procedure: Procedure) -> tuple[int, int, int, int]:
-        """The crop box these models were trained on, for ``camera``."""
+        """The crop box of the classifiers, for ``camera``."""
         return fixture_roi(camera, procedure, self.margin_m, self.height_m)
 
+    def prepare(self, frame: np.ndarray, camera: Camera, procedure: Procedure) -> np.ndarray:
+        """The ``(S, S, 3)`` model input of one BGR frame: the fixture crop (classify) or the letterboxed frame (detect)."""
+        if self.task == "classify":
+            return crop(frame, self.roi(camera, procedure), self.imgsz)
+        return letterbox(frame, self.imgsz)
+
     def predict(self, cell: int, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Classify ``(N, S, S, 3)`` BGR uint8 crops with one cell's model: stage ``(N,)`` and confidence ``(N,)``."""
+        """Run one cell's model on ``(N, S, S, 3)`` BGR uint8 inputs: stage ``(N,)`` and confidence ``(N,)``.
+
+        Detection: the stage is the class of the most confident box (one workpiece per view).
+        """
         import torch
 
         net, classes = self.models[cell]
         x = torch.from_numpy(np.ascontiguousarray(images[..., ::-1].transpose(0, 3, 1, 2))).float() / 255.0
         with torch.no_grad():
-            probs = net(x)[0].numpy()
-        best = probs.argmax(axis=1)
-        return np.array(classes)[best], probs[np.arange(len(best)), best]
+            out = net(x)[0].numpy()
+        if self.task == "classify":
+            best = out.argmax(axis=1)
+            return np.array(classes)[best], out[np.arange(len(best)), best]
+        scores = out[:, 4:, :]  # (N, classes, anchors), sigmoid scores
+        flat = scores.reshape(len(scores), -1).argmax(axis=1)
+        cls, anchor = np.unravel_index(flat, scores.shape[1:])
+        return np.array(classes)[cls], scores[np.arange(len(scores)), cls, anchor]

@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analysis.context import StepContext
-from analysis.stage_models import StageModels, crop
+from analysis.stage_models import StageModels
 from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
 
@@ -101,7 +101,7 @@ def predict_views(ctx: StepContext, models: StageModels, sets, every: int) -> tu
     crops = np.zeros((len(views), len(chosen), models.imgsz, models.imgsz, 3), np.uint8)
     have = np.zeros((len(views), len(chosen)), bool)
     for v, name in enumerate(views):
-        roi = models.roi(rig[session.streams[name].spec.camera], ctx.procedure)
+        camera = rig[session.streams[name].spec.camera]
         idx = sets.frame_index[name]
         want = {int(idx.data[t]): j for j, t in enumerate(chosen) if not np.ma.getmaskarray(idx)[t]}
         if not want:
@@ -109,7 +109,7 @@ def predict_views(ctx: StepContext, models: StageModels, sets, every: int) -> tu
         for i, frame in enumerate(session.frames(name, 0, max(want) + 1)):
             j = want.get(i)
             if j is not None:
-                crops[v, j] = crop(frame, roi, models.imgsz)
+                crops[v, j] = models.prepare(frame, camera, ctx.procedure)
                 have[v, j] = True
         ctx.progress(v + 1, len(views) + 1)
     preds, confs = {}, {}

@@ -476,16 +476,24 @@ def train_stages(
     stride: Annotated[int, typer.Option(help="Use every n-th frame of each view.")] = 3,
     val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
     weights: Annotated[
-        Path | None, typer.Option(help="Start from these ultralytics weights instead of the untrained yolov8n-cls.yaml.", show_default=False)
+        Path | None, typer.Option(help="Start from these ultralytics weights instead of the untrained packaged yaml.", show_default=False)
     ] = None,
+    task: Annotated[
+        str, typer.Option(help="classify (yolov8n-cls on fixture crops, the default, cheapest) or detect (yolov8s on whole frames, the thesis's choice).")
+    ] = "classify",
+    device: Annotated[str, typer.Option(help="Training device: cpu, or cuda / cuda:0 where there is one.")] = "cpu",
     procedure: ProcedureOpt = None,
 ) -> None:
-    """Train the stage classifiers (yolov8n-cls on fixture crops, offline, CPU); writes OUT/model_<id>.pt and OUT/manifest.json."""
+    """Train the stage models (offline, from ultralytics' packaged yaml); writes OUT/model_<id>.pt and OUT/manifest.json.
+
+    Labels come from each session's stage_labels.csv (start_s,end_s,stage; seconds from the first frame) where an engineer wrote
+    one, else from the simulator's truth. Sessions are split, never frames: the last --val sessions validate.
+    """
     from analysis.stage_models import train_stage_models
     from recorder.config import load_procedure
 
     with _progress_bar("train") as bar:
-        task = bar.add_task("train", total=None)
+        bar_task = bar.add_task("train", total=None)
         manifest = train_stage_models(
             [*sessions, *(more or [])],
             out,
@@ -496,10 +504,13 @@ def train_stages(
             imgsz,
             stride,
             weights=weights,
-            progress=lambda d, t: bar.update(task, completed=d, total=t),
+            progress=lambda d, t: bar.update(bar_task, completed=d, total=t),
+            task=task,
+            device=device,
         )
     for cell, info in manifest["cells"].items():
-        typer.echo(f"  model {cell}: stages {info['stages']}, val top-1 {info['val_top1']:.3f}, {info['seconds_per_epoch']:.1f} s/epoch")
+        metric = f"val top-1 {info['val_top1']:.3f}" if "val_top1" in info else f"val mAP50 {info['val_map50']:.3f}"
+        typer.echo(f"  model {cell}: stages {info['stages']}, {metric}, {info['seconds_per_epoch']:.1f} s/epoch")
     typer.echo(f"wrote {out}")
 
 
@@ -545,6 +556,29 @@ def bench_fusion(
 
     for line in fusion_lines(fusion_benchmark(session, noise_px, missing, seed, mediapipe)):
         typer.echo(line)
+
+
+@bench_app.command("review")
+def bench_review(
+    session: Annotated[
+        Path | None,
+        typer.Option(help="SESSION to log (analysed or not). Default: simulate 60 s at full size first (about 10 minutes here).", show_default=False),
+    ] = None,
+    duration: Annotated[float, typer.Option(help="Seconds to simulate when no --session is given.")] = 60.0,
+) -> None:
+    """Review recording: .rrd size per minute and logging time, H.264 video against JPEG frames, in one run."""
+    import tempfile
+
+    from review.bench import review_benchmark, review_lines
+
+    with tempfile.TemporaryDirectory(prefix="asmcheck-bench-") as tmp:
+        if session is None:
+            from recorder.sim.station import SimOptions, simulate_session
+
+            typer.echo(f"simulating {duration:.0f} s at full size ...")
+            session = simulate_session(Path(tmp) / "session", SimOptions(seed=0, duration_s=duration)).path
+        for line in review_lines(review_benchmark(session)):
+            typer.echo(line)
 
 
 @app.command("import")

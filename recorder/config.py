@@ -85,7 +85,9 @@ class StageSettings:
     """Multi-view sliding YOLO group state logic (thesis 3.2.4)."""
 
     n_stable: int = _setting(10, "consecutive frame sets of a non-central consensus before a transition (thesis: 10)", min=1)
-    consensus: Literal["all", "majority"] = _setting("all", "how many views must agree: all (thesis) or a majority")
+    consensus: Literal["all", "majority"] = _setting(
+        "majority", "how many views must agree: a majority (default, by measurement: one occluded view no longer blocks a transition) or all (thesis)"
+    )
     models: str = _setting("", "folder written by `asmcheck train stages` (relative paths: to the working directory); empty: no stage step")
     every: int = _setting(1, "run the stage models on every n-th frame set (the state holds in between)", min=1)
 

@@ -86,6 +86,29 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     assert 0.0 <= s["timeline_accuracy"] <= 1.0 and np.array(s["confusion"]).sum() > 0
 
 
+def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path) -> None:
+    from analysis.stage_eval import evaluate_session, summarise
+    from analysis.stage_models import letterbox
+    from recorder.session import open_session
+
+    proc = load_procedure()
+    samples = session_samples(tiny_sessions[0], 1, 6)
+    assert any(s.box is not None for s in samples)  # the simulator's workpiece boxes
+    manifest = train_stage_models(tiny_sessions, tmp_path / "det", proc, mode="single", epochs=1, imgsz=64, stride=2, batch=8, task="detect")
+    assert manifest["task"] == "detect" and manifest["base"] == "yolov8s.yaml" and "val_map50" in manifest["cells"]["0"]
+    models = StageModels(tmp_path / "det")
+    session = open_session(tiny_sessions[1])
+    frame = next(session.frames("kinect"))
+    x = models.prepare(frame, session.rig()["kinect"], proc)
+    assert x.shape == (64, 64, 3) and np.array_equal(x, letterbox(frame, 64))
+    stage, conf = models.predict(0, np.stack([x, x]))
+    assert stage.shape == (2,) and set(stage) <= {1, 2, 3, 4, 5, 6} and np.all((conf >= 0) & (conf <= 1))
+    s = summarise([evaluate_session(models, tiny_sessions[1], proc, proc.settings.stages)], 6)
+    assert np.array(s["confusion"]).sum() > 0
+    with pytest.raises(AsmcheckError, match="--task"):
+        train_stage_models(tiny_sessions, tmp_path / "x", proc, task="segment")
+
+
 def test_labels_from_an_engineers_csv(tiny_sessions, tmp_path: Path) -> None:
     import shutil
 

@@ -539,6 +539,129 @@ def eval_stages(
             typer.echo(line)
 
 
+DataOpt = Annotated[list[str], typer.Option("--data", help="Motion data: fpha:DIR (FPHA's Hand_pose_annotation_v1, or a folder holding it); repeatable.")]
+SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of training.")]
+
+
+def _load_motions(specs: list[str]):
+    from analysis.motion_data import load_fpha, parse_data_spec
+
+    motions = []
+    for spec in specs:
+        kind, path = parse_data_spec(spec)
+        if kind != "fpha":
+            raise AsmcheckError(path, "sessions: data for the similarity model comes with the templates and score steps (not built yet); use fpha:DIR")
+        motions += load_fpha(path)
+    return motions
+
+
+def _similarity_config(name: str, epochs: int | None):
+    from analysis.similarity_eval import with_epochs
+    from analysis.similarity_model import THESIS_CONFIG, ModelConfig
+
+    if name not in ("default", "thesis"):
+        raise AsmcheckError(None, f"--config {name!r}: expected default or thesis")
+    return with_epochs(ModelConfig() if name == "default" else THESIS_CONFIG, epochs)
+
+
+ConfigOpt = Annotated[
+    str, typer.Option("--config", help="default (asmcheck's, chosen by measurement) or thesis (d_model 128, 8 heads, 100 frames, no augmentation).")
+]
+EpochsOpt = Annotated[int | None, typer.Option(help="Training epochs (default: the configuration's).", show_default=False)]
+
+
+@train_app.command("similarity")
+def train_similarity(
+    data: DataOpt,
+    out: Annotated[Path, typer.Option(help="New folder for model.safetensors and model.json.")],
+    config: ConfigOpt = "default",
+    epochs: EpochsOpt = None,
+    seed: SeedOpt = 0,
+    device: Annotated[str, typer.Option(help="cpu, or cuda where there is one.")] = "cpu",
+) -> None:
+    """Train the Siamese Transformer on same/different-action pairs; 15% of the sequences (per action) validate and set the threshold."""
+    import numpy as np
+
+    from analysis.similarity import best_threshold, draw_pairs
+    from analysis.similarity_eval import dtw_scores, split_sequences
+    from analysis.similarity_model import save_model, train
+
+    if out.exists() and any(out.iterdir()):
+        raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
+    motions = _load_motions(data)
+    cfg = _similarity_config(config, epochs)
+    train_m, val_m = split_sequences(motions, 0.15, seed)
+    val_pairs = draw_pairs([m.action for m in val_m], min(2000, 20 * len(val_m)), np.random.default_rng(seed + 1))
+    with _progress_bar("train") as bar:
+        task = bar.add_task("train similarity", total=cfg.epochs)
+        result = train(
+            train_m,
+            val_m,
+            cfg,
+            seed,
+            device,
+            progress=lambda e, n, h: bar.update(task, completed=e, description=f"val acc {h['val_accuracy']:.3f}"),
+            val_pairs=val_pairs,
+        )
+    dtw_th = best_threshold(dtw_scores(val_m, val_pairs), val_pairs[:, 2])
+    extra = {
+        "data": data,
+        "subjects": sorted({m.subject for m in motions}),
+        "train_sequences": len(train_m),
+        "val_sequences": len(val_m),
+        "dtw_threshold": dtw_th,
+    }
+    save_model(out, result, extra)
+    typer.echo(f"validation: accuracy {result.val['accuracy']:.3f}, ROC-AUC {result.val['auc']:.3f} at threshold {result.threshold:.3f}")
+    typer.echo(f"trained in {result.seconds:.0f} s ({result.step_ms:.0f} ms per step of {cfg.batch} pairs); wrote {out}")
+
+
+@eval_app.command("similarity")
+def eval_similarity(
+    data: DataOpt,
+    model: Annotated[
+        Path | None, typer.Option(help="A folder written by `asmcheck train similarity` (evaluated on --data at its own threshold).", show_default=False)
+    ] = None,
+    protocol: Annotated[
+        str | None, typer.Option(help="Without --model: a (the thesis's random pairs, 80/20 after pairing) or b (subject-disjoint).", show_default=False)
+    ] = None,
+    test_subjects: Annotated[str, typer.Option(help="Protocol b: comma-separated test subjects.")] = "Subject_4",
+    frames: Annotated[str | None, typer.Option(help="Protocol a: only sequences of MIN-MAX frames (the thesis: 70-130).", show_default=False)] = None,
+    pairs: Annotated[int, typer.Option(help="Balanced test pairs (protocol b and --model).")] = 1000,
+    seed: SeedOpt = 0,
+    config: ConfigOpt = "default",
+    epochs: EpochsOpt = None,
+) -> None:
+    """Pair accuracy, ROC-AUC and F1 (threshold from validation data only), with a DTW baseline on the same pairs; first line `accuracy: 0.xxx`."""
+    from analysis.similarity_eval import evaluate_saved, protocol_a, protocol_b, table_lines
+    from analysis.similarity_model import THESIS_CONFIG, load_model
+
+    motions = _load_motions(data)
+    if model is not None:
+        m = load_model(model)
+        result = evaluate_saved(m, motions, pairs, seed, m.meta.get("dtw_threshold"))
+    elif protocol == "b":
+        subjects = [s.strip() for s in test_subjects.split(",") if s.strip()]
+        missing = set(subjects) - {mo.subject for mo in motions}
+        if missing:
+            raise AsmcheckError(None, f"--test-subjects: {', '.join(sorted(missing))} not in the data")
+        thesis = THESIS_CONFIG if epochs is None else _similarity_config("thesis", epochs)
+        result = protocol_b(motions, subjects, pairs, seed, _similarity_config(config, epochs), thesis)
+    elif protocol == "a":
+        rng = None
+        if frames is not None:
+            try:
+                lo, hi = (int(v) for v in frames.split("-"))
+                rng = (lo, hi)
+            except ValueError:
+                raise AsmcheckError(None, f"--frames {frames!r}: expected MIN-MAX, e.g. 70-130") from None
+        result = protocol_a(motions, seed, _similarity_config(config, epochs), rng)
+    else:
+        raise AsmcheckError(None, "give --model DIR, or --protocol a or b")
+    for line in table_lines(result):
+        typer.echo(line)
+
+
 bench_app = typer.Typer(help="Benchmarks: speed and accuracy, each against the obvious alternative, in one run.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 

@@ -1,0 +1,133 @@
+"""Hand-motion sequences for the similarity model: FPHA files and analysed sessions' actions.
+
+A :class:`Motion` is one action performed once: ``(T, 21, 3)`` metres in MediaPipe's joint order,
+with its action label and who performed it. FPHA (Garcia-Hernando et al., CVPR 2018) stores
+``Subject_*/<action>/<seq>/skeleton.txt``: per line a frame index and 21 x (x, y, z) in
+millimetres, in FPHA's own joint order (wrist; the five MCPs; then PIP, DIP, TIP finger by
+finger), converted here at load time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from recorder.errors import AsmcheckError
+
+logger = logging.getLogger(__name__)
+
+# MediaPipe joint j is FPHA joint FPHA_TO_MEDIAPIPE[j]: wrist; thumb base (FPHA "thumb MCP", MediaPipe CMC),
+# thumb PIP/DIP/TIP (MediaPipe MCP/IP/TIP); then per finger its MCP and PIP, DIP, TIP.
+FPHA_TO_MEDIAPIPE = np.array([0, 1, 6, 7, 8, 2, 9, 10, 11, 3, 12, 13, 14, 4, 15, 16, 17, 5, 18, 19, 20])
+
+
+@dataclass(frozen=True)
+class Motion:
+    """One performance of an action.
+
+    Attributes
+    ----------
+    joints
+        ``(T, 21, 3)`` metres, MediaPipe joint order; NaN where a joint is unknown.
+    action
+        Action label (FPHA: the action folder name; sessions: the procedure's action id as text).
+    subject
+        Who performed it (FPHA: ``Subject_3``; sessions: the session folder name).
+    source
+        The file or session it came from.
+    """
+
+    joints: np.ndarray
+    action: str
+    subject: str
+    source: str
+
+    @property
+    def frames(self) -> int:
+        return int(self.joints.shape[0])
+
+
+def read_fpha_skeleton(path: Path) -> np.ndarray:
+    """One FPHA ``skeleton.txt`` as ``(T, 21, 3)`` metres in MediaPipe's joint order.
+
+    Raises
+    ------
+    AsmcheckError
+        The file is empty or not 1 + 63 numbers per line.
+    """
+    try:
+        data = np.loadtxt(path, dtype=float, ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise AsmcheckError(path, f"not an FPHA skeleton file ({exc})") from None
+    if data.size == 0:
+        raise AsmcheckError(path, "empty")
+    if data.shape[1] != 64:
+        raise AsmcheckError(path, f"expected 64 values per line (frame index + 21 x 3), got {data.shape[1]}")
+    joints = data[:, 1:].reshape(-1, 21, 3) / 1000.0
+    return joints[:, FPHA_TO_MEDIAPIPE]
+
+
+def load_fpha(root: Path, subjects: list[str] | None = None) -> list[Motion]:
+    """Every sequence under an FPHA ``Hand_pose_annotation_v1`` folder (or a folder holding one).
+
+    ``subjects`` (e.g. ``["Subject_1"]``) limits the subjects; empty or broken files are skipped
+    with a warning naming them.
+    """
+    root = Path(root)
+    if (root / "Hand_pose_annotation_v1").is_dir():
+        root = root / "Hand_pose_annotation_v1"
+    if not root.is_dir():
+        raise AsmcheckError(root, "not a folder")
+    subject_dirs = sorted((d for d in root.iterdir() if d.is_dir() and re.fullmatch(r"Subject_\d+", d.name)), key=lambda d: int(d.name.split("_")[1]))
+    if subjects is not None:
+        subject_dirs = [d for d in subject_dirs if d.name in subjects]
+    if not subject_dirs:
+        raise AsmcheckError(root, "has no Subject_<n> folders (expected FPHA's Hand_pose_annotation_v1 layout)")
+    out = []
+    skipped = []
+    for sd in subject_dirs:
+        for path in sorted(sd.glob("*/*/skeleton.txt")):
+            try:
+                joints = read_fpha_skeleton(path)
+            except AsmcheckError as exc:
+                skipped.append(exc.message)
+                continue
+            out.append(Motion(joints, path.parent.parent.name, sd.name, str(path)))
+    for message in skipped:
+        logger.warning("skipped %s", message)
+    if not out:
+        raise AsmcheckError(root, "no readable skeleton.txt files")
+    return out
+
+
+def parse_data_spec(spec: str) -> tuple[str, Path]:
+    """``fpha:DIR`` or ``sessions:DIR`` -> (kind, path)."""
+    kind, sep, path = spec.partition(":")
+    if not sep or kind not in ("fpha", "sessions") or not path:
+        raise AsmcheckError(None, f"--data {spec!r}: expected fpha:DIR or sessions:DIR")
+    return kind, Path(path)
+
+
+def session_actions(session_path: Path) -> list[Motion]:
+    """The actions of an analysed session (``analysis/keypoints3d.parquet`` + ``analysis/actions.json``), right hand."""
+    from analysis import actions as actions_step
+    from analysis.keypoints3d import OUTPUT, read_keypoints3d
+
+    session_path = Path(session_path)
+    a = session_path / "analysis"
+    path = a / actions_step.OUTPUT
+    try:
+        acts = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise AsmcheckError(path, "missing: analyse the session (with stage models) first") from None
+    X = read_keypoints3d(a / OUTPUT)["X"]
+    return [
+        Motion(X[act["start_set"] : act["end_set"] + 1], str(act["action"]), session_path.name, f"{session_path}#action{act['action']}")
+        for act in acts.get("actions", [])
+        if act["end_set"] > act["start_set"]
+    ]

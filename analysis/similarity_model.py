@@ -1,0 +1,299 @@
+"""The thesis's Transformer Siamese similarity model (3.3): training, saving, loading, scoring.
+
+Encoder (shared by both inputs): a linear embedding of the 63 features to ``d_model``, scaled by
+``sqrt(d_model)``, sinusoidal positions, Transformer encoder layers, mean pooling over the valid
+frames. Pair head: ``[fA; fB; |fA - fB|; fA * fB]``, a LayerNorm, an MLP to one logit, trained with
+``BCEWithLogitsLoss`` and Adam. A model folder holds ``model.safetensors`` (weights) and
+``model.json`` (configuration, normalisation, threshold and metrics).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from analysis.motion_data import Motion
+from analysis.similarity import Normalisation, batch_features, best_threshold, draw_pairs, pair_metrics, resample
+from recorder.errors import AsmcheckError
+
+logger = logging.getLogger(__name__)
+
+WEIGHTS = "model.safetensors"
+CONFIG = "model.json"
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network and training settings (defaults: this project's, chosen by measurement; see THESIS_CONFIG)."""
+
+    d_model: int = 64
+    heads: int = 4
+    layers: int = 2
+    ff: int = 128
+    dropout: float = 0.1
+    epochs: int = 40
+    pairs_per_epoch: int = 2048
+    batch: int = 64
+    lr: float = 5e-4
+    augment: bool = True  # rotation about the vertical, scale and speed jitter of the training motions
+    class_weight: float = 0.5  # weight of an auxiliary action-classification loss on the encoder (0: pairs only)
+    normalisation: Normalisation = field(default_factory=Normalisation)
+
+
+THESIS_CONFIG = ModelConfig(
+    d_model=128, heads=8, layers=2, ff=512, dropout=0.1, epochs=40, pairs_per_epoch=2048, batch=64, lr=1e-3, augment=False, class_weight=0.0,
+    normalisation=Normalisation(frame="wrist", scale=False, rotate=False, length="pad", frames=100),
+)  # fmt: skip
+
+
+def _torch():
+    import torch
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    return torch
+
+
+def build_network(config: ModelConfig, n_classes: int = 0):
+    """The Siamese network (a ``torch.nn.Module``): ``forward(xa, ma, xb, mb) -> logits``; ``encode(x, m)``."""
+    torch = _torch()
+    nn = torch.nn
+
+    class Siamese(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            d = config.d_model
+            self.embed = nn.Linear(63, d)
+            n = config.normalisation.frames
+            pos = torch.arange(n).unsqueeze(1)
+            div = torch.exp(torch.arange(0, d, 2) * (-math.log(10000.0) / d))
+            pe = torch.zeros(n, d)
+            pe[:, 0::2] = torch.sin(pos * div)
+            pe[:, 1::2] = torch.cos(pos * div)
+            self.register_buffer("pe", pe, persistent=False)
+            layer = nn.TransformerEncoderLayer(d, config.heads, config.ff, config.dropout, batch_first=True)
+            self.encoder = nn.TransformerEncoder(layer, config.layers, enable_nested_tensor=False)
+            self.norm = nn.LayerNorm(4 * d)
+            self.head = nn.Sequential(nn.Linear(4 * d, d), nn.ReLU(), nn.Dropout(config.dropout), nn.Linear(d, 1))
+            self.classes = nn.Linear(d, n_classes) if n_classes else None
+
+        def encode(self, x, mask):
+            h = self.embed(x) * math.sqrt(config.d_model) + self.pe[: x.shape[1]]
+            h = self.encoder(h, src_key_padding_mask=~mask)
+            w = mask.unsqueeze(-1).float()
+            return (h * w).sum(1) / w.sum(1).clamp(min=1.0)
+
+        def pair(self, fa, fb):
+            return self.head(self.norm(torch.cat([fa, fb, (fa - fb).abs(), fa * fb], dim=1))).squeeze(1)
+
+        def forward(self, xa, ma, xb, mb):
+            return self.pair(self.encode(xa, ma), self.encode(xb, mb))
+
+    return Siamese()
+
+
+def _augment(motion: Motion, rng: np.random.Generator) -> np.ndarray:
+    """A jittered copy of a motion: rotation about the vertical (+-20 deg), scale (+-10%), speed and a trimmed start/end."""
+    j = motion.joints
+    T = len(j)
+    keep = rng.uniform(0.85, 1.0)
+    start = int(rng.uniform(0, 1 - keep) * T)
+    j = j[start : start + max(2, int(keep * T))]
+    j = resample(j, max(2, int(len(j) * rng.uniform(0.8, 1.25))))
+    a = np.radians(rng.uniform(-20, 20))
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return (j @ R.T) * rng.uniform(0.9, 1.1)
+
+
+@dataclass
+class TrainResult:
+    """What training produced."""
+
+    network: object
+    config: ModelConfig
+    threshold: float
+    val: dict[str, float]
+    history: list[dict[str, float]]
+    seconds: float
+    step_ms: float
+    actions: list[str]
+
+
+def _embed(network, x: np.ndarray, mask: np.ndarray, batch: int = 256) -> np.ndarray:
+    """``(N, d)`` encodings of ``(N, frames, 63)`` features (each sequence encoded once)."""
+    torch = _torch()
+    network.eval()
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(x), batch):
+            out.append(network.encode(torch.from_numpy(np.ascontiguousarray(x[s : s + batch])), torch.from_numpy(np.ascontiguousarray(mask[s : s + batch]))))
+    return torch.cat(out).numpy() if out else np.zeros((0, 0), np.float32)
+
+
+def _pair_scores(network, fa: np.ndarray, fb: np.ndarray) -> np.ndarray:
+    """Similarities in [0, 1] of encoded pairs ``(P, d)``."""
+    torch = _torch()
+    network.eval()
+    with torch.no_grad():
+        return torch.sigmoid(network.pair(torch.from_numpy(fa), torch.from_numpy(fb))).numpy()
+
+
+def train(
+    train_motions: Sequence[Motion],
+    val_motions: Sequence[Motion],
+    config: ModelConfig,
+    seed: int = 0,
+    device: str = "cpu",
+    progress: Callable[[int, int, dict], None] | None = None,
+    train_pairs: np.ndarray | None = None,
+    val_pairs: np.ndarray | None = None,
+) -> TrainResult:
+    """Train on pairs drawn afresh every epoch from ``train_motions`` (or the fixed ``train_pairs``,
+    rows ``i, j, same``); validate on a fixed balanced pair set of ``val_motions`` (or ``val_pairs``)
+    each epoch, keep the best epoch's weights, choose the threshold on the validation pairs."""
+    torch = _torch()
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    norm = config.normalisation
+    actions = sorted({m.action for m in train_motions})
+    class_of = {a: i for i, a in enumerate(actions)}
+    net = build_network(config, len(actions) if config.class_weight > 0 else 0).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.epochs)
+    bce = torch.nn.BCEWithLogitsLoss()
+    ce = torch.nn.CrossEntropyLoss()
+    vx, vm = batch_features(val_motions, norm)
+    if val_pairs is None:
+        val_pairs = draw_pairs([m.action for m in val_motions], min(2000, 20 * len(val_motions)), np.random.default_rng(seed + 1))
+    vpairs = val_pairs
+    labels = np.array([class_of[m.action] for m in train_motions])
+    clean = batch_features(train_motions, norm)
+    best, best_state, history = -1.0, None, []
+    t0 = time.perf_counter()
+    steps, step_time = 0, 0.0
+    for epoch in range(config.epochs):
+        if config.augment:
+            feats = [batch_features([Motion(_augment(m, rng), m.action, m.subject, m.source)], norm) for m in train_motions]
+            x, mk = np.concatenate([f[0] for f in feats]), np.concatenate([f[1] for f in feats])
+        else:
+            x, mk = clean
+        if train_pairs is not None:
+            pairs = train_pairs[rng.permutation(len(train_pairs))]
+        else:
+            pairs = draw_pairs([m.action for m in train_motions], config.pairs_per_epoch, rng)
+        net.train()
+        losses = []
+        for s in range(0, len(pairs), config.batch):
+            ts = time.perf_counter()
+            p = pairs[s : s + config.batch]
+            xa, ma, xb, mb = (torch.from_numpy(v).to(device) for v in (x[p[:, 0]], mk[p[:, 0]], x[p[:, 1]], mk[p[:, 1]]))
+            fa, fb = net.encode(xa, ma), net.encode(xb, mb)
+            loss = bce(net.pair(fa, fb), torch.from_numpy(p[:, 2].astype(np.float32)).to(device))
+            if net.classes is not None:
+                ya = torch.from_numpy(labels[p[:, 0]]).to(device)
+                yb = torch.from_numpy(labels[p[:, 1]]).to(device)
+                loss = loss + config.class_weight * (ce(net.classes(fa), ya) + ce(net.classes(fb), yb)) / 2
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            step_time += time.perf_counter() - ts
+            steps += 1
+        sched.step()
+        net.cpu()
+        f = _embed(net, vx, vm)
+        scores = _pair_scores(net, f[vpairs[:, 0]], f[vpairs[:, 1]])
+        net.to(device)
+        th = best_threshold(scores, vpairs[:, 2])
+        m = pair_metrics(scores, vpairs[:, 2], th)
+        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), **{f"val_{k}": v for k, v in m.items()}})
+        if m["accuracy"] > best:
+            best, best_state, best_th, best_m = m["accuracy"], {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}, th, m
+        if progress is not None:
+            progress(epoch + 1, config.epochs, history[-1])
+    net.load_state_dict(best_state)
+    net.cpu().eval()
+    return TrainResult(net, config, best_th, best_m, history, time.perf_counter() - t0, 1000 * step_time / max(1, steps), actions)
+
+
+def score_pairs(network, motions: Sequence[Motion], pairs: np.ndarray, norm: Normalisation) -> np.ndarray:
+    """Similarity in [0, 1] of each pair of ``motions`` (rows ``i, j, ...``); every motion is encoded once."""
+    x, m = batch_features(motions, norm)
+    f = _embed(network, x, m)
+    return _pair_scores(network, f[pairs[:, 0]], f[pairs[:, 1]])
+
+
+def _config_to_json(c: ModelConfig) -> dict:
+    return asdict(c)
+
+
+def _config_from_json(d: dict) -> ModelConfig:
+    d = dict(d)
+    d["normalisation"] = Normalisation(**d["normalisation"])
+    return ModelConfig(**d)
+
+
+def save_model(folder: Path, result: TrainResult, extra: dict | None = None) -> None:
+    """Write ``model.safetensors`` and ``model.json`` into a new folder."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    if folder.exists() and any(folder.iterdir()):
+        raise AsmcheckError(folder, "already exists and is not empty (nothing was overwritten)")
+    folder.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in result.network.state_dict().items()}, str(folder / WEIGHTS))
+    meta = {
+        "config": _config_to_json(result.config),
+        "threshold": result.threshold,
+        "val": result.val,
+        "actions": result.actions,
+        "classes_head": result.network.classes is not None,
+        "train_seconds": result.seconds,
+        "step_ms": result.step_ms,
+        "history": result.history,
+        **(extra or {}),
+    }
+    (folder / CONFIG).write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+
+
+@dataclass
+class SimilarityModel:
+    """A loaded model: network, configuration and decision threshold."""
+
+    network: object
+    config: ModelConfig
+    threshold: float
+    meta: dict
+
+    def score(self, motions: Sequence[Motion], pairs: np.ndarray) -> np.ndarray:
+        """Similarity in [0, 1] of each pair of ``motions`` (rows ``i, j, ...``)."""
+        return score_pairs(self.network, motions, pairs, self.config.normalisation)
+
+
+def load_model(folder: Path) -> SimilarityModel:
+    """Load a model folder (weights from safetensors: no pickle)."""
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    path = folder / CONFIG
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise AsmcheckError(path, "missing: not a folder written by `asmcheck train similarity`") from None
+    except json.JSONDecodeError as exc:
+        raise AsmcheckError(path, f"not valid JSON ({exc})") from None
+    config = _config_from_json(meta["config"])
+    net = build_network(config, len(meta["actions"]) if meta.get("classes_head") else 0)
+    try:
+        state = load_file(str(folder / WEIGHTS))
+    except FileNotFoundError:
+        raise AsmcheckError(folder / WEIGHTS, "missing") from None
+    net.load_state_dict(state)
+    net.eval()
+    return SimilarityModel(net, config, float(meta["threshold"]), meta)

@@ -9,6 +9,7 @@ finger), converted here at load time.
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import re
@@ -61,11 +62,15 @@ def read_fpha_skeleton(path: Path) -> np.ndarray:
         The file is empty or not 1 + 63 numbers per line.
     """
     try:
-        data = np.loadtxt(path, dtype=float, ndmin=2)
-    except (OSError, ValueError) as exc:
-        raise AsmcheckError(path, f"not an FPHA skeleton file ({exc})") from None
-    if data.size == 0:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AsmcheckError(path, f"cannot be read ({exc})") from None
+    if not text.strip():
         raise AsmcheckError(path, "empty")
+    try:
+        data = np.loadtxt(io.StringIO(text), dtype=float, ndmin=2)
+    except ValueError as exc:
+        raise AsmcheckError(path, f"not an FPHA skeleton file ({exc})") from None
     if data.shape[1] != 64:
         raise AsmcheckError(path, f"expected 64 values per line (frame index + 21 x 3), got {data.shape[1]}")
     joints = data[:, 1:].reshape(-1, 21, 3) / 1000.0

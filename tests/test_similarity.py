@@ -1,0 +1,146 @@
+"""Action similarity: FPHA loading, normalisation, DTW, pairs and metrics, a small real training run."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO, SHARED_DATA
+
+from analysis.motion_data import FPHA_TO_MEDIAPIPE, Motion, load_fpha, read_fpha_skeleton
+from analysis.similarity import Normalisation, best_threshold, draw_pairs, dtw_distance, features, pair_metrics, resample
+from recorder.errors import AsmcheckError
+
+FPHA = SHARED_DATA / "fpha"
+
+
+def _hand(rng: np.random.Generator) -> np.ndarray:
+    """A plausible static right hand ``(21, 3)`` metres (wrist at the origin, fingers along +x)."""
+    base = np.zeros((21, 3))
+    for f, y in enumerate((-0.03, -0.015, 0.0, 0.015, 0.03)):
+        for k in range(4):
+            base[1 + 4 * f + k] = [0.03 + 0.02 * k + (0.04 if k and f else 0.0), y, 0.0]
+    return base + rng.normal(0, 0.001, base.shape)
+
+
+def _motion(kind: int, T: int, rng: np.random.Generator, subject: str = "S") -> Motion:
+    """Class 0: the hand moves along x; class 1: it circles in the y-z plane."""
+    t = np.linspace(0, 1, T)[:, None]
+    path = np.hstack([0.2 * t, 0 * t, 0 * t]) if kind == 0 else np.hstack([0 * t, 0.1 * np.sin(2 * np.pi * t), 0.1 * np.cos(2 * np.pi * t)])
+    joints = _hand(rng)[None] + path[:, None, :] + rng.normal(0, 0.002, (T, 21, 3))
+    return Motion(joints + np.array([0.1, 0.2, 0.5]), f"action{kind}", subject, "synthetic")
+
+
+def _write_fpha(root: Path, motions: list[Motion]) -> None:
+    inverse = np.argsort(FPHA_TO_MEDIAPIPE)
+    for i, m in enumerate(motions):
+        d = root / "Hand_pose_annotation_v1" / m.subject / m.action / str(i)
+        d.mkdir(parents=True)
+        fpha = m.joints[:, inverse] * 1000.0
+        rows = np.hstack([np.arange(len(fpha))[:, None], fpha.reshape(len(fpha), 63)])
+        np.savetxt(d / "skeleton.txt", rows, fmt=["%04d"] + ["%.4f"] * 63)
+
+
+def test_fpha_reader_maps_joints_and_units(tmp_path: Path, caplog) -> None:
+    rng = np.random.default_rng(0)
+    motions = [_motion(k % 2, 30, rng, subject=f"Subject_{1 + k // 4}") for k in range(8)]
+    _write_fpha(tmp_path, motions)
+    empty = tmp_path / "Hand_pose_annotation_v1" / "Subject_1" / "action0" / "99"
+    empty.mkdir()
+    (empty / "skeleton.txt").write_text("")
+    loaded = load_fpha(tmp_path)
+    assert len(loaded) == 8 and any("empty" in r.message for r in caplog.records)
+    by_source = {Path(m.source).parent.name: m for m in loaded}
+    np.testing.assert_allclose(by_source["0"].joints, motions[0].joints, atol=1e-6)
+    assert {m.subject for m in load_fpha(tmp_path, ["Subject_2"])} == {"Subject_2"}
+    with pytest.raises(AsmcheckError, match="expected 64 values"):
+        bad = tmp_path / "bad.txt"
+        bad.write_text("0 1 2 3\n")
+        read_fpha_skeleton(bad)
+
+
+@pytest.mark.skipif(not FPHA.is_dir(), reason=f"FPHA annotations not found at {FPHA}")
+def test_real_fpha_hand_has_plausible_bones() -> None:
+    motions = load_fpha(FPHA, ["Subject_1"])
+    assert len(motions) > 150 and len({m.action for m in motions}) == 45
+    j = motions[0].joints
+    palm = np.linalg.norm(j[:, 9] - j[:, 0], axis=1).mean()  # wrist - middle MCP, metres
+    phalanx = np.linalg.norm(j[:, 6] - j[:, 5], axis=1).mean()  # index MCP - PIP
+    assert 0.06 < palm < 0.11 and 0.025 < phalanx < 0.06
+
+
+def test_normalisation_invariances() -> None:
+    rng = np.random.default_rng(1)
+    m = _motion(1, 40, rng).joints
+    norm = Normalisation()
+    f, mask = features(m, norm)
+    assert f.shape == (norm.frames, 63) and mask.all()
+    a = np.radians(35)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    moved = 1.3 * (m @ R.T) + [1.0, -2.0, 0.5]  # rotated, scaled, moved
+    np.testing.assert_allclose(features(moved, norm)[0], f, atol=1e-4)
+    padded, pmask = features(m, Normalisation(frame="wrist", scale=False, rotate=False, length="pad", frames=100))
+    assert pmask.sum() == 40 and np.all(padded[40:] == 0) and np.allclose(padded[:40, :3], 0)  # wrist row is zero
+    gappy = m.copy()
+    gappy[5:8, 3] = np.nan
+    assert np.all(np.isfinite(features(gappy, norm)[0]))
+    np.testing.assert_allclose(resample(np.arange(5.0)[:, None], 9)[:, 0], np.linspace(0, 4, 9))
+
+
+def test_dtw_pairs_and_metrics() -> None:
+    rng = np.random.default_rng(2)
+    x = np.cumsum(rng.normal(size=(1, 32, 3)), axis=1)
+    warped = resample(resample(x[0], 20), 32)[None]  # the same path at another speed
+    other = np.cumsum(rng.normal(size=(1, 32, 3)), axis=1)
+    d = dtw_distance(np.concatenate([x, x, x]), np.concatenate([x, warped, other]))
+    assert d[0] == 0 and d[1] < d[2]
+    labels = ["a"] * 5 + ["b"] * 5 + ["c"]
+    pairs = draw_pairs(labels, 200, np.random.default_rng(0))
+    lab = np.array(labels)
+    assert pairs[:, 2].sum() == 100 and np.all(pairs[:, 0] != pairs[:, 1])
+    assert np.all((lab[pairs[:, 0]] == lab[pairs[:, 1]]) == pairs[:, 2].astype(bool))
+    scores = np.array([0.9, 0.8, 0.3, 0.1])
+    same = np.array([1, 1, 0, 0])
+    th = best_threshold(scores, same)
+    assert 0.3 < th < 0.8 and pair_metrics(scores, same, th) == {"accuracy": 1.0, "f1": 1.0, "auc": 1.0, "threshold": th}
+    assert pair_metrics(np.array([0.5, 0.5]), np.array([1, 0]), 0.4)["auc"] == 0.5
+
+
+def test_training_learns_and_the_saved_model_scores_the_same(tmp_path: Path) -> None:
+    import dataclasses
+
+    from analysis.similarity_model import ModelConfig, load_model, save_model, score_pairs, train
+
+    rng = np.random.default_rng(3)
+    train_m = [_motion(k % 2, int(rng.integers(25, 45)), rng) for k in range(40)]
+    val_m = [_motion(k % 2, int(rng.integers(25, 45)), rng) for k in range(16)]
+    cfg = dataclasses.replace(ModelConfig(), epochs=4, pairs_per_epoch=256, d_model=32, ff=64)
+    result = train(train_m, val_m, cfg, seed=0)
+    assert result.val["accuracy"] >= 0.9 and len(result.history) == 4
+    save_model(tmp_path / "m", result)
+    with pytest.raises(AsmcheckError, match="not empty"):
+        save_model(tmp_path / "m", result)
+    model = load_model(tmp_path / "m")
+    pairs = draw_pairs([m.action for m in val_m], 40, np.random.default_rng(1))
+    np.testing.assert_allclose(model.score(val_m, pairs), score_pairs(result.network, val_m, pairs, cfg.normalisation), atol=1e-6)
+    assert (tmp_path / "m" / "model.safetensors").read_bytes()[:8] != b"\x80\x02\x8a\x0a"  # not a pickle
+
+
+def test_train_and_eval_similarity_commands(tmp_path: Path) -> None:
+    def asm(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "asmcheck", *args], capture_output=True, text=True, cwd=REPO, timeout=600)
+
+    rng = np.random.default_rng(4)
+    _write_fpha(tmp_path / "fpha", [_motion(k % 2, 30, rng, subject=f"Subject_{1 + k // 10}") for k in range(30)])
+    r = asm("train", "similarity", "--data", f"fpha:{tmp_path / 'fpha'}", "--out", str(tmp_path / "model"), "--epochs", "2")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "model" / "model.json").exists()
+    r = asm("eval", "similarity", "--model", str(tmp_path / "model"), "--data", f"fpha:{tmp_path / 'fpha' / 'Hand_pose_annotation_v1'}", "--pairs", "50")
+    assert r.returncode == 0, r.stderr
+    first = r.stdout.splitlines()[0]
+    assert first.startswith("accuracy: ") and 0.0 <= float(first.split()[1]) <= 1.0 and "DTW" in r.stdout
+    r = asm("eval", "similarity", "--data", f"fpha:{tmp_path / 'nowhere'}")
+    assert r.returncode == 2 and "not a folder" in r.stderr

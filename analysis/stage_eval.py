@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.stage_models import StageModels
-from analysis.stages import consensus, run_state_machine
+from analysis.stages import consensus, run_state_machine, sequence_lookup
 from analysis.sync import match_frame_sets
 from recorder.config import Procedure, StageSettings
 from recorder.session import open_session
@@ -65,13 +65,13 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
         preds[cell] = np.ma.array(p, mask=~present)
     if models.mode == "single":
         per_view = np.ma.getdata(preds[0])
-        timeline = run_state_machine(lambda k: consensus(preds[0], settings.consensus), T, settings.n_stable, "single")
+        timeline = run_state_machine(sequence_lookup(consensus(preds[0], settings.consensus)), T, settings.n_stable, "single")
     else:
         cells = sorted(preds)
         stacked = np.stack([np.ma.getdata(preds[k]) for k in cells])  # (cells, V, T)
         per_view = stacked[np.searchsorted(cells, truth), :, np.arange(T)].T  # the cell centred on the true stage
         cons = {k: consensus(p, settings.consensus) for k, p in preds.items()}
-        timeline = run_state_machine(lambda k: cons[k], T, settings.n_stable, "group")
+        timeline = run_state_machine(sequence_lookup(cons), T, settings.n_stable, "group")
     changes = [(int(t), int(truth[t])) for t in np.flatnonzero(np.diff(truth)) + 1]
     return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes)
 

@@ -237,6 +237,20 @@ def _balance(split: Path, target: int) -> None:
             os.link(f, folder / f"{f.stem}_dup{i}{f.suffix}")
 
 
+def _start_from(state: dict) -> Callable:
+    """An ultralytics callback that copies ``state`` (a state dict, e.g. the single model's) into the
+    model being trained, every tensor whose name and shape match (all but the new class layer)."""
+
+    def callback(trainer) -> None:
+        own = trainer.model.state_dict()
+        keep = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+        trainer.model.load_state_dict(keep, strict=False)
+        trainer.ema.ema.load_state_dict(keep, strict=False)
+        logger.info("started from the base model: %d of %d tensors", len(keep), len(own))
+
+    return callback
+
+
 def _ultralytics_env(config_dir: Path) -> None:
     """Offline settings: no network probes, and a font where ultralytics looks for Arial.ttf."""
     os.environ["YOLO_OFFLINE"] = "1"
@@ -258,7 +272,7 @@ def train_stage_models(
     procedure: Procedure,
     mode: str = "group",
     val_sessions: int = 1,
-    epochs: int = 20,
+    epochs: int = 10,
     imgsz: int = 128,
     stride: int = 3,
     batch: int = 32,
@@ -268,13 +282,18 @@ def train_stage_models(
     progress: Callable[[int, int], None] | None = None,
     task: str = "classify",
     device: str = "cpu",
+    group_init: bool = True,
+    cell_epochs: int = 3,
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
     The last ``val_sessions`` sessions are the validation set. ``task`` ``classify`` trains
     ``yolov8n-cls`` on fixture crops; ``detect`` trains ``yolov8s`` (the thesis's choice) on whole
     frames with a box around the workpiece labelled with the stage (needs known boxes: simulated
-    sessions).
+    sessions). A ``group`` with ``group_init`` first trains a single model over all stages for
+    ``epochs`` and starts every cell from its weights for ``cell_epochs`` more: each cell then
+    specialises features learnt from every stage's images, instead of learning from the third of
+    them it covers (measured better; README).
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -311,15 +330,14 @@ def train_stage_models(
         written = {
             split: write_images(items, tmp / "all" / split, imgsz, procedure, margin_m, height_m, task) for split, items in (("train", train_s), ("val", val_s))
         }
+        import torch
         from ultralytics import YOLO
 
-        for done, (cell, stages) in enumerate(plan.items()):
-            data = tmp / f"cell{cell}"
+        def fit(name: str, stages: list[int], n_epochs: int, init: dict | None):
+            data = tmp / name
             counts = {st: sum(1 for _, stage, _ in written["train"] if stage == st) for st in stages}
             if min(counts.values()) == 0:
-                raise AsmcheckError(
-                    None, f"cell {cell}: no training images of stage(s) {[s for s, n in counts.items() if n == 0]}; add sessions that show them"
-                )
+                raise AsmcheckError(None, f"{name}: no training images of stage(s) {[s for s, n in counts.items() if n == 0]}; add sessions that show them")
             if task == "classify":
                 for split in ("train", "val"):
                     for st in stages:
@@ -333,26 +351,35 @@ def train_stage_models(
             else:
                 target = str(_detection_cell(data, stages, written))
             model = YOLO(str(weights) if weights is not None else TASKS[task])
+            if init is not None:
+                model.add_callback("on_pretrain_routine_end", _start_from(init))
             t0 = time.perf_counter()
             result = model.train(
-                data=target, epochs=epochs, imgsz=imgsz, batch=batch, device=device, amp=device != "cpu", workers=0, project=str(tmp / "runs"),
-                name=f"cell{cell}", exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=0, deterministic=True, **AUGMENT,
+                data=target, epochs=n_epochs, imgsz=imgsz, batch=batch, device=device, amp=device != "cpu", workers=0, project=str(tmp / "runs"),
+                name=name, exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=0, deterministic=True, **AUGMENT,
             )  # fmt: skip
             seconds = time.perf_counter() - t0
-            import torch
-
             classes = [int(model.model.names[i].removeprefix("stage")) for i in range(len(model.model.names))]
-            torch.save(model.model.float().state_dict(), out / f"model_{cell}.pt")
             metric = {"val_top1": float(getattr(result, "top1", float("nan")))} if task == "classify" else {"val_map50": float(result.box.map50)}
-            manifest["cells"][str(cell)] = {
+            info = {
                 "stages": stages,
                 "classes": classes,
-                "file": f"model_{cell}.pt",
                 "train_images": counts,
                 **metric,
+                "epochs": n_epochs,
                 "train_seconds": seconds,
-                "seconds_per_epoch": seconds / epochs,
+                "seconds_per_epoch": seconds / n_epochs,
             }
+            return model.model.float().state_dict(), info
+
+        base = None
+        if mode == "group" and group_init:
+            base, info = fit("base", list(range(1, n_stages + 1)), epochs, None)
+            manifest["base_model"] = {**info, "note": "a single model over all stages; every cell starts from its weights"}
+        for done, (cell, stages) in enumerate(plan.items()):
+            state, info = fit(f"cell{cell}", stages, cell_epochs if base is not None else epochs, base)
+            torch.save(state, out / f"model_{cell}.pt")
+            manifest["cells"][str(cell)] = {**info, "file": f"model_{cell}.pt"}
             if progress is not None:
                 progress(done + 1, len(plan))
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")

@@ -56,11 +56,22 @@ class StageTimeline:
     transitions: list[dict] = field(default_factory=list)
 
 
-def run_state_machine(consensus_of: Callable[[int], np.ma.MaskedArray], T: int, n_stable: int, mode: str) -> StageTimeline:
+def sequence_lookup(cons_by_cell: dict[int, np.ma.MaskedArray] | np.ma.MaskedArray) -> Callable[[int, int], int | None]:
+    """``consensus_at(k, t)`` over precomputed ``(T,)`` consensus sequences (one per cell, or one for all)."""
+
+    def at(k: int, t: int) -> int | None:
+        seq = cons_by_cell if isinstance(cons_by_cell, np.ndarray) else cons_by_cell[k]
+        return None if np.ma.getmaskarray(seq)[t] else int(np.ma.getdata(seq)[t])
+
+    return at
+
+
+def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_stable: int, mode: str) -> StageTimeline:
     """Apply the stability filter and the sliding rule.
 
-    ``consensus_of(k)`` is the ``(T,)`` consensus sequence of the model for active stage ``k``
-    (the same sequence for every ``k`` in single mode). Only a consensus different from the active
+    ``consensus_at(k, t)`` is the consensus of the model for active stage ``k`` at frame set ``t``
+    (``None``: no consensus; the same model for every ``k`` in single mode), asked for in time
+    order, so a caller can compute it lazily: only the active cell's model runs. Only a consensus different from the active
     stage counts; in group mode a cell knows only k - 1 and k + 1. A transition is *confirmed* at
     the ``n_stable``-th frame set of the run (``confirmed_index``: what a live view can know) and
     dated from the run's first frame set (``set_index``: the active timeline changes there).
@@ -71,9 +82,8 @@ def run_state_machine(consensus_of: Callable[[int], np.ma.MaskedArray], T: int, 
     state, run_stage, run = 1, None, 0
     transitions = []
     for t in range(T):  # a state machine: each frame set depends on the state the last one left
-        seq = consensus_of(state)
         used[t] = state
-        c = None if np.ma.getmaskarray(seq)[t] else int(np.ma.getdata(seq)[t])
+        c = consensus_at(state, t)
         if c is not None:
             cons[t] = c
         if c is None or c == state or (mode == "group" and abs(c - state) != 1):
@@ -91,46 +101,81 @@ def run_state_machine(consensus_of: Callable[[int], np.ma.MaskedArray], T: int, 
     return StageTimeline(active, used, cons, transitions)
 
 
-def predict_views(ctx: StepContext, models: StageModels, sets, every: int) -> tuple[dict[int, np.ma.MaskedArray], dict[int, np.ndarray], list[str]]:
-    """Per cell: ``(V, T)`` predicted stages and confidences on every ``every``-th frame set."""
-    session = ctx.session
+def prepare_views(ctx_session, procedure, models: StageModels, sets, every: int, progress: Callable[[int, int], None] | None = None):
+    """Decode every view once: ``(V, J, S, S, 3)`` model inputs at the chosen frame sets ``(J,)``
+    (every ``every``-th), ``(V, J)`` presence, and the view names."""
+    session = ctx_session
     rig = session.rig()
     views = [n for n, i in session.streams.items() if i.spec.kind == "colour"]
-    T = len(sets)
-    chosen = np.arange(0, T, every)
-    crops = np.zeros((len(views), len(chosen), models.imgsz, models.imgsz, 3), np.uint8)
+    chosen = np.arange(0, len(sets), every)
+    inputs = np.zeros((len(views), len(chosen), models.imgsz, models.imgsz, 3), np.uint8)
     have = np.zeros((len(views), len(chosen)), bool)
     for v, name in enumerate(views):
         camera = rig[session.streams[name].spec.camera]
         idx = sets.frame_index[name]
         want = {int(idx.data[t]): j for j, t in enumerate(chosen) if not np.ma.getmaskarray(idx)[t]}
-        if not want:
-            continue
-        for i, frame in enumerate(session.frames(name, 0, max(want) + 1)):
-            j = want.get(i)
-            if j is not None:
-                crops[v, j] = models.prepare(frame, camera, ctx.procedure)
-                have[v, j] = True
-        ctx.progress(v + 1, len(views) + 1)
-    preds, confs = {}, {}
-    for cell in models.models:
-        p = np.zeros((len(views), T), np.int64)
-        c = np.full((len(views), T), np.nan)
-        m = np.ones((len(views), T), bool)
-        for v in range(len(views)):
-            stage, conf = models.predict(cell, crops[v, have[v]])
-            cols = chosen[have[v]]
-            # hold each prediction until the next evaluated frame set
-            filled = np.searchsorted(cols, np.arange(T), side="right") - 1
-            ok = filled >= 0
-            full_stage = np.zeros(T, np.int64)
-            full_conf = np.full(T, np.nan)
-            full_stage[ok] = stage[filled[ok]]
-            full_conf[ok] = conf[filled[ok]]
-            p[v], c[v], m[v] = full_stage, full_conf, ~ok
-        preds[cell] = np.ma.array(p, mask=m)
-        confs[cell] = c
-    return preds, confs, views
+        if want:
+            for i, frame in enumerate(session.frames(name, 0, max(want) + 1)):
+                j = want.get(i)
+                if j is not None:
+                    inputs[v, j] = models.prepare(frame, camera, procedure)
+                    have[v, j] = True
+        if progress is not None:
+            progress(v + 1, len(views) + 1)
+    return inputs, have, chosen, views
+
+
+class LazyCells:
+    """Per-view predictions of each cell, computed in batched chunks only where that cell is asked.
+
+    Frame set ``t`` holds the prediction of the last chosen frame set at or before it (``every``).
+    """
+
+    def __init__(self, models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, rule: str, chunk: int = 64) -> None:
+        self.models, self.inputs, self.have, self.rule, self.chunk = models, inputs, have, rule, chunk
+        V, J = have.shape
+        self.col = np.searchsorted(chosen, np.arange(T), side="right") - 1  # (T,) chosen column holding at t
+        self.stage = {k: np.zeros((V, J), np.int64) for k in models.models}
+        self.conf = {k: np.full((V, J), np.nan) for k in models.models}
+        self.done = {k: np.zeros(J, bool) for k in models.models}
+        self.evaluated = 0  # view images run through a model
+
+    def _compute(self, cell: int, j: int) -> None:
+        cols = np.arange(j, min(j + self.chunk, self.have.shape[1]))
+        cols = cols[~self.done[cell][cols]]
+        for v in range(self.have.shape[0]):
+            use = cols[self.have[v, cols]]
+            if len(use):
+                self.stage[cell][v, use], self.conf[cell][v, use] = self.models.predict(cell, self.inputs[v, use])
+                self.evaluated += len(use)
+        self.done[cell][cols] = True
+
+    def views_at(self, cell: int, t: int) -> np.ma.MaskedArray:
+        """``(V,)`` per-view stage of ``cell`` at frame set ``t`` (masked: no image)."""
+        j = self.col[t]
+        if j < 0:
+            return np.ma.masked_all(self.have.shape[0], np.int64)
+        if not self.done[cell][j]:
+            self._compute(cell, j)
+        return np.ma.array(self.stage[cell][:, j], mask=~self.have[:, j])
+
+    def consensus_at(self, cell: int, t: int) -> int | None:
+        c = consensus(self.views_at(cell, t)[:, None], self.rule)
+        return None if np.ma.getmaskarray(c)[0] else int(np.ma.getdata(c)[0])
+
+    def conf_at(self, cell: int, t: int) -> np.ndarray:
+        j = self.col[t]
+        return np.full(self.have.shape[0], np.nan) if j < 0 else np.where(self.have[:, j], self.conf[cell][:, j], np.nan)
+
+
+def infer(models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, settings) -> tuple[StageTimeline, LazyCells]:
+    """The stage timeline: the active cell's model (group) or the single model, consensus, stability filter."""
+    cells = LazyCells(models, inputs, have, chosen, T, settings.consensus)
+    if models.mode == "single":
+        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single")
+    else:
+        timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group")
+    return timeline, cells
 
 
 def run(ctx: StepContext) -> list[str]:
@@ -138,21 +183,12 @@ def run(ctx: StepContext) -> list[str]:
     s = ctx.procedure.settings.stages
     models = StageModels(Path(s.models))
     sets = read_frame_sets(ctx.analysis_dir / SYNC_OUTPUT)
-    preds, confs, views = predict_views(ctx, models, sets, s.every)
     T = len(sets)
-    cons_by_cell = {k: consensus(p, s.consensus) for k, p in preds.items()}
-    if models.mode == "single":
-        timeline = run_state_machine(lambda k: cons_by_cell[0], T, s.n_stable, "single")
-        cell_at = np.zeros(T, np.int64)
-    else:
-        timeline = run_state_machine(lambda k: cons_by_cell[k], T, s.n_stable, "group")
-        cell_at = timeline.used
-    cols_t = np.arange(T)
-    stacked = np.ma.stack([preds[k] for k in sorted(preds)])  # (cells, V, T)
-    order = {k: i for i, k in enumerate(sorted(preds))}
-    pick = np.array([order[int(k)] for k in cell_at])
-    per_view = stacked[pick, :, cols_t].T  # (V, T)
-    per_conf = np.stack([confs[k] for k in sorted(confs)])[pick, :, cols_t].T
+    inputs, have, chosen, views = prepare_views(ctx.session, ctx.procedure, models, sets, s.every, ctx.progress)
+    timeline, cells = infer(models, inputs, have, chosen, T, s)
+    cell_at = np.zeros(T, np.int64) if models.mode == "single" else timeline.used
+    per_view = np.ma.stack([cells.views_at(int(k), t) for t, k in enumerate(cell_at)], axis=1)  # (V, T): what the active cell saw
+    per_conf = np.stack([cells.conf_at(int(k), t) for t, k in enumerate(cell_at)], axis=1)
     cons = timeline.consensus
     for tr in timeline.transitions:
         tr["time_ns"] = int(sets.time_ns[tr["set_index"]])

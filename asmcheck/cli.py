@@ -471,7 +471,7 @@ def train_stages(
     out: Annotated[Path, typer.Option(help="New folder for the models and manifest.json.")],
     more: Annotated[list[Path] | None, typer.Argument(help="More sessions (what follows --sessions S).", show_default=False)] = None,
     mode: Annotated[str, typer.Option(help="group (one model per stage over k-1, k, k+1: the thesis's YOLO group) or single.")] = "group",
-    epochs: Annotated[int, typer.Option(help="Training epochs per model.")] = 20,
+    epochs: Annotated[int, typer.Option(help="Training epochs per model (a group: of the single model its cells start from).")] = 10,
     imgsz: Annotated[int, typer.Option(help="Square input size of the fixture crops, px.")] = 128,
     stride: Annotated[int, typer.Option(help="Use every n-th frame of each view.")] = 3,
     val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
@@ -482,6 +482,8 @@ def train_stages(
         str, typer.Option(help="classify (yolov8n-cls on fixture crops, the default, cheapest) or detect (yolov8s on whole frames, the thesis's choice).")
     ] = "classify",
     device: Annotated[str, typer.Option(help="Training device: cpu, or cuda / cuda:0 where there is one.")] = "cpu",
+    cell_epochs: Annotated[int, typer.Option(help="Group: epochs of each cell, started from a single model trained for --epochs first.")] = 3,
+    from_scratch: Annotated[bool, typer.Option("--from-scratch", help="Group: train every cell from scratch for --epochs instead.")] = False,
     procedure: ProcedureOpt = None,
 ) -> None:
     """Train the stage models (offline, from ultralytics' packaged yaml); writes OUT/model_<id>.pt and OUT/manifest.json.
@@ -507,6 +509,8 @@ def train_stages(
             progress=lambda d, t: bar.update(bar_task, completed=d, total=t),
             task=task,
             device=device,
+            group_init=not from_scratch,
+            cell_epochs=cell_epochs,
         )
     for cell, info in manifest["cells"].items():
         metric = f"val top-1 {info['val_top1']:.3f}" if "val_top1" in info else f"val mAP50 {info['val_map50']:.3f}"
@@ -678,6 +682,19 @@ def bench_fusion(
     from analysis.bench import fusion_benchmark, fusion_lines
 
     for line in fusion_lines(fusion_benchmark(session, noise_px, missing, seed, mediapipe)):
+        typer.echo(line)
+
+
+@bench_app.command("stages")
+def bench_stages(
+    models: Annotated[list[Path], typer.Option("--models", help="Folders written by `asmcheck train stages` (e.g. a single and a group), timed in one run.")],
+    session: Annotated[Path, typer.Option(help="A SESSION to run them on.")],
+    every: Annotated[int, typer.Option(help="Run the models on every n-th frame set.")] = 1,
+) -> None:
+    """Stage inference: frame sets per second of each model folder on one session (decode and crop, then models + state machine)."""
+    from analysis.bench import stages_benchmark, stages_lines
+
+    for line in stages_lines(stages_benchmark(models, session, every)):
         typer.echo(line)
 
 

@@ -41,32 +41,64 @@ def tiny_sessions(tmp_path_factory) -> list[Path]:
 def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_path: Path) -> None:
     proc = load_procedure()
     assert {s.stage for s in session_samples(tiny_sessions[0], 1, 6)} == {1, 2, 3, 4, 5, 6}
-    manifest = train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64, stride=2, batch=16)
+    manifest = train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64, stride=2, batch=16, cell_epochs=1)
     assert set(manifest["cells"]) == {"1", "2", "3", "4", "5", "6"} and manifest["cells"]["3"]["classes"] == [2, 3, 4]
+    assert manifest["base_model"]["classes"] == [1, 2, 3, 4, 5, 6]  # the single model every cell started from
     models = StageModels(tmp_path / "group")
     stage, conf = models.predict(3, np.zeros((4, 64, 64, 3), np.uint8))
     assert stage.shape == (4,) and set(stage) <= {2, 3, 4} and np.all((conf > 0) & (conf <= 1))
+    # the lazy inference (only the active cell runs) gives the timeline of the full evaluation
+    from analysis.stage_eval import evaluate_session
+    from analysis.stages import infer, prepare_views
+    from analysis.sync import match_frame_sets
+    from recorder.session import open_session
+
+    session = open_session(tiny_sessions[1])
+    names = [n for n, i in session.streams.items() if i.spec.kind == "colour"]
+    sets = match_frame_sets({n: session.timestamps(n).host_time_ns for n in names}, {n: session.streams[n].spec.fps for n in names})
+    inputs, have, chosen, _ = prepare_views(session, proc, models, sets, 1)
+    timeline, cells = infer(models, inputs, have, chosen, len(sets), proc.settings.stages)
+    np.testing.assert_array_equal(timeline.active, evaluate_session(models, tiny_sessions[1], proc, proc.settings.stages).active)
+    assert cells.evaluated <= have.sum() * (1 + len(timeline.transitions))
     with pytest.raises(AsmcheckError, match="already exists and is not empty"):
         train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64)
     with pytest.raises(AsmcheckError, match="need more than 1 session"):
         train_stage_models(tiny_sessions[:1], tmp_path / "x", proc)
 
 
+def test_cells_start_from_the_base_models_weights() -> None:
+    from types import SimpleNamespace
+
+    import torch
+    from ultralytics.nn.tasks import ClassificationModel
+
+    from analysis.stage_models import _start_from
+
+    base = ClassificationModel("yolov8n-cls.yaml", nc=6, verbose=False)
+    cell = ClassificationModel("yolov8n-cls.yaml", nc=3, verbose=False)
+    ema = ClassificationModel("yolov8n-cls.yaml", nc=3, verbose=False)
+    _start_from(base.state_dict())(SimpleNamespace(model=cell, ema=SimpleNamespace(ema=ema)))
+    b, c, e = base.state_dict(), cell.state_dict(), ema.state_dict()
+    same = [k for k in c if c[k].shape == b[k].shape]
+    assert len(same) == len(c) - 2  # all but the new class layer's weight and bias
+    assert all(torch.equal(c[k], b[k]) and torch.equal(e[k], b[k]) for k in same)
+
+
 def test_consensus_and_state_machine() -> None:
-    from analysis.stages import consensus, run_state_machine
+    from analysis.stages import consensus, run_state_machine, sequence_lookup
 
     pred = np.ma.array([[1, 2, 2, 2], [1, 2, 3, 2], [1, 2, 2, 2]], mask=[[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]])
     assert consensus(pred, "all").tolist() == [1, 2, None, None]
     assert consensus(pred, "majority").tolist() == [1, 2, 2, 2]
     seq = np.ma.array([1] * 5 + [2] * 12 + [1] * 3 + [2] * 10 + [3] * 9 + [1] * 20)
-    tl = run_state_machine(lambda k: seq, len(seq), 10, "group")
+    tl = run_state_machine(sequence_lookup(seq), len(seq), 10, "group")
     # 12 x stage 2 moves forward; 3 x 1 and 9 x 3 are too short; the final 20 x 1 move back (rework)
     assert [(t["from"], t["to"], t["set_index"], t["confirmed_index"]) for t in tl.transitions] == [(1, 2, 5, 14), (2, 1, 39, 48)]
     assert tl.active[4] == 1 and tl.active[5] == 2 and tl.active[38] == 2 and tl.active[39] == 1  # dated from each run's start
-    tl = run_state_machine(lambda k: seq, len(seq), 3, "group")
+    tl = run_state_machine(sequence_lookup(seq), len(seq), 3, "group")
     assert [(t["from"], t["to"]) for t in tl.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3)]  # 3 -> 1 is no neighbour: ignored
     assert tl.transitions[1]["kind"] == "backward (rework)"
-    single = run_state_machine(lambda k: seq, len(seq), 3, "single")
+    single = run_state_machine(sequence_lookup(seq), len(seq), 3, "single")
     assert [(t["from"], t["to"]) for t in single.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3), (3, 1)]
 
 
@@ -82,7 +114,9 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     assert [o.status for o in out] == ["ran", "ran"]
     table = read_stages(tiny_sessions[1] / "analysis" / "stages.parquet")
     assert {"pred.kinect", "conf.left", "consensus", "active"} <= set(table)
-    s = summarise([evaluate_session(StageModels(tmp_path / "single"), tiny_sessions[1], proc, proc.settings.stages)], 6)
+    ev = evaluate_session(StageModels(tmp_path / "single"), tiny_sessions[1], proc, proc.settings.stages)
+    np.testing.assert_array_equal(table["active"], ev.active)  # the step (lazy, active cell only) and the evaluation agree
+    s = summarise([ev], 6)
     assert 0.0 <= s["timeline_accuracy"] <= 1.0 and np.array(s["confusion"]).sum() > 0
 
 

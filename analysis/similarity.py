@@ -42,7 +42,7 @@ class Normalisation:
 
     frame: Literal["wrist_trajectory", "wrist"] = "wrist_trajectory"
     scale: bool = True
-    rotate: bool = True
+    rotate: bool = False
     length: Literal["resample", "pad"] = "resample"
     frames: int = 32
 

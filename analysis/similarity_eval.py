@@ -84,7 +84,14 @@ def protocol_b(
     }
 
 
-def protocol_a(motions: Sequence[Motion], seed: int, config: ModelConfig, frames: tuple[int, int] | None = None, n_each: int = 1000) -> dict:
+def protocol_a(
+    motions: Sequence[Motion],
+    seed: int,
+    config: ModelConfig,
+    frames: tuple[int, int] | None = None,
+    n_each: int = 1000,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict:
     """The thesis's protocol: ``n_each`` same and ``n_each`` different pairs from all sequences (optionally only
     those of ``frames`` = (min, max) length), split 80/20 after pairing; 10% of the training pairs validate."""
     pool = [m for m in motions if frames is None or frames[0] <= m.frames <= frames[1]]
@@ -94,7 +101,9 @@ def protocol_a(motions: Sequence[Motion], seed: int, config: ModelConfig, frames
     test_pairs, rest = pairs[:n_test], pairs[n_test:]
     n_val = len(rest) // 10
     val_pairs, train_pairs = rest[:n_val], rest[n_val:]
-    r = train(pool, pool, config, seed, train_pairs=train_pairs, val_pairs=val_pairs)
+    r = train(
+        pool, pool, config, seed, train_pairs=train_pairs, val_pairs=val_pairs, progress=None if progress is None else lambda e, n, h: progress("model", e, n)
+    )
     rows = [
         _row(
             f"Siamese Transformer ({'thesis config' if config == THESIS_CONFIG else 'asmcheck default'})",

@@ -38,7 +38,7 @@ class ModelConfig:
     layers: int = 2
     ff: int = 128
     dropout: float = 0.1
-    epochs: int = 40
+    epochs: int = 30
     pairs_per_epoch: int = 2048
     batch: int = 64
     lr: float = 5e-4
@@ -48,7 +48,7 @@ class ModelConfig:
 
 
 THESIS_CONFIG = ModelConfig(
-    d_model=128, heads=8, layers=2, ff=512, dropout=0.1, epochs=40, pairs_per_epoch=2048, batch=64, lr=1e-3, augment=False, class_weight=0.0,
+    d_model=128, heads=8, layers=2, ff=512, dropout=0.1, epochs=10, pairs_per_epoch=2048, batch=64, lr=1e-3, augment=False, class_weight=0.0,
     normalisation=Normalisation(frame="wrist", scale=False, rotate=False, length="pad", frames=100),
 )  # fmt: skip
 

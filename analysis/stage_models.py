@@ -282,7 +282,7 @@ def train_stage_models(
     progress: Callable[[int, int], None] | None = None,
     task: str = "classify",
     device: str = "cpu",
-    group_init: bool = True,
+    group_init: bool = False,
     cell_epochs: int = 3,
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
@@ -293,7 +293,7 @@ def train_stage_models(
     sessions). A ``group`` with ``group_init`` first trains a single model over all stages for
     ``epochs`` and starts every cell from its weights for ``cell_epochs`` more: each cell then
     specialises features learnt from every stage's images, instead of learning from the third of
-    them it covers (measured better; README).
+    them it covers (better per-view precision and recall, a worse timeline: README).
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")

@@ -471,7 +471,7 @@ def train_stages(
     out: Annotated[Path, typer.Option(help="New folder for the models and manifest.json.")],
     more: Annotated[list[Path] | None, typer.Argument(help="More sessions (what follows --sessions S).", show_default=False)] = None,
     mode: Annotated[str, typer.Option(help="group (one model per stage over k-1, k, k+1: the thesis's YOLO group) or single.")] = "group",
-    epochs: Annotated[int, typer.Option(help="Training epochs per model (a group: of the single model its cells start from).")] = 10,
+    epochs: Annotated[int, typer.Option(help="Training epochs per model (with --from-single: of the single model the cells start from).")] = 10,
     imgsz: Annotated[int, typer.Option(help="Square input size of the fixture crops, px.")] = 128,
     stride: Annotated[int, typer.Option(help="Use every n-th frame of each view.")] = 3,
     val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
@@ -482,8 +482,10 @@ def train_stages(
         str, typer.Option(help="classify (yolov8n-cls on fixture crops, the default, cheapest) or detect (yolov8s on whole frames, the thesis's choice).")
     ] = "classify",
     device: Annotated[str, typer.Option(help="Training device: cpu, or cuda / cuda:0 where there is one.")] = "cpu",
-    cell_epochs: Annotated[int, typer.Option(help="Group: epochs of each cell, started from a single model trained for --epochs first.")] = 3,
-    from_scratch: Annotated[bool, typer.Option("--from-scratch", help="Group: train every cell from scratch for --epochs instead.")] = False,
+    from_single: Annotated[
+        bool, typer.Option("--from-single", help="Group: first train a single model for --epochs, then start every cell from it for --cell-epochs.")
+    ] = False,
+    cell_epochs: Annotated[int, typer.Option(help="With --from-single: epochs of each cell.")] = 3,
     procedure: ProcedureOpt = None,
 ) -> None:
     """Train the stage models (offline, from ultralytics' packaged yaml); writes OUT/model_<id>.pt and OUT/manifest.json.
@@ -509,7 +511,7 @@ def train_stages(
             progress=lambda d, t: bar.update(bar_task, completed=d, total=t),
             task=task,
             device=device,
-            group_init=not from_scratch,
+            group_init=from_single,
             cell_epochs=cell_epochs,
         )
     for cell, info in manifest["cells"].items():
@@ -650,7 +652,15 @@ def eval_similarity(
         if missing:
             raise AsmcheckError(None, f"--test-subjects: {', '.join(sorted(missing))} not in the data")
         thesis = THESIS_CONFIG if epochs is None else _similarity_config("thesis", epochs)
-        result = protocol_b(motions, subjects, pairs, seed, _similarity_config(config, epochs), thesis)
+        with _progress_bar("train") as bar:
+            tasks: dict[str, object] = {}
+
+            def show(name: str, done: int, total: int) -> None:
+                if name not in tasks:
+                    tasks[name] = bar.add_task(f"train {name}", total=total)
+                bar.update(tasks[name], completed=done)
+
+            result = protocol_b(motions, subjects, pairs, seed, _similarity_config(config, epochs), thesis, progress=show)
     elif protocol == "a":
         rng = None
         if frames is not None:
@@ -659,7 +669,9 @@ def eval_similarity(
                 rng = (lo, hi)
             except ValueError:
                 raise AsmcheckError(None, f"--frames {frames!r}: expected MIN-MAX, e.g. 70-130") from None
-        result = protocol_a(motions, seed, _similarity_config(config, epochs), rng)
+        with _progress_bar("train") as bar:
+            task = bar.add_task("train", total=None)
+            result = protocol_a(motions, seed, _similarity_config(config, epochs), rng, progress=lambda name, e, n: bar.update(task, completed=e, total=n))
     else:
         raise AsmcheckError(None, "give --model DIR, or --protocol a or b")
     for line in table_lines(result):

@@ -91,6 +91,7 @@ def protocol_a(
     frames: tuple[int, int] | None = None,
     n_each: int = 1000,
     progress: Callable[[str, int, int], None] | None = None,
+    label: str = "asmcheck default",
 ) -> dict:
     """The thesis's protocol: ``n_each`` same and ``n_each`` different pairs from all sequences (optionally only
     those of ``frames`` = (min, max) length), split 80/20 after pairing; 10% of the training pairs validate."""

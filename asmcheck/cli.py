@@ -459,6 +459,28 @@ def calibrate_export(
     typer.echo(f"wrote {out}")
 
 
+template_app = typer.Typer(help="Standard templates: correct sessions whose actions the others are compared with.", no_args_is_help=True)
+app.add_typer(template_app, name="template")
+
+
+@template_app.command("add")
+def template_add(
+    session: SessionArg,
+    templates: Annotated[Path | None, typer.Option(help="Templates folder (default: the procedure's templates.dir).", show_default=False)] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace the procedure's existing template.")] = False,
+    procedure: ProcedureOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """Register an analysed, correct SESSION's actions as the standard template of its procedure."""
+    from analysis.pipeline import load_session_procedure
+    from analysis.templates import add_template
+    from recorder.session import open_session
+
+    proc = load_session_procedure(open_session(session), procedure, settings or ())
+    t = add_template(session, proc, templates, force)
+    typer.echo(f"template for {proc.name!r}: {len(t.actions)} actions from {t.session}; wrote {t.folder}")
+
+
 train_app = typer.Typer(help="Train the models of a new product from its sessions.", no_args_is_help=True)
 app.add_typer(train_app, name="train")
 
@@ -671,7 +693,10 @@ def eval_similarity(
                 raise AsmcheckError(None, f"--frames {frames!r}: expected MIN-MAX, e.g. 70-130") from None
         with _progress_bar("train") as bar:
             task = bar.add_task("train", total=None)
-            result = protocol_a(motions, seed, _similarity_config(config, epochs), rng, progress=lambda name, e, n: bar.update(task, completed=e, total=n))
+            result = protocol_a(
+                motions, seed, _similarity_config(config, epochs), rng, progress=lambda name, e, n: bar.update(task, completed=e, total=n),
+                label="thesis config" if config == "thesis" else "asmcheck default",
+            )  # fmt: skip
     else:
         raise AsmcheckError(None, "give --model DIR, or --protocol a or b")
     for line in table_lines(result):

@@ -156,7 +156,7 @@ class Action:
 class Templates:
     """Where the standard (correct) executions of the actions are kept."""
 
-    dir: str = _setting("templates", "folder of registered templates, relative to the procedure file")
+    dir: str = _setting("templates", "folder of registered templates (one subfolder per procedure); relative paths: to the working directory")
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,11 @@ from analysis import stages as stages_step
 from analysis import sync as sync_step
 from analysis.context import StepContext
 from analysis.pipeline import Step
+from analysis.similarity import resample
+from analysis.sync import read_frame_sets
+from analysis.templates import Template, load_template, template_dir
 from recorder.config import Procedure
+from recorder.errors import AsmcheckError
 from recorder.session import Session, open_session
 from review import layout
 from review.log import (
@@ -37,6 +41,7 @@ from review.log import (
     log_procedure,
     log_rig,
     log_stages,
+    log_template_hand,
     log_video,
     log_world,
     read_events,
@@ -89,7 +94,10 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
 
     rec = rr.RecordingStream(layout.APPLICATION_ID, recording_id=f"{session.path.name}-{session.meta.get('start_time_utc', '')}")
     look_at = procedure.fixture.center_m if procedure.fixture is not None else None
-    rec.save(out, default_blueprint=layout.blueprint([session.streams[n].spec.camera for n in colour], look_at))
+    template = load_template(procedure) if (session.analysis_dir / actions_step.OUTPUT).exists() else None
+    if template is not None and template.session.resolve() == session.path.resolve():
+        template = None
+    rec.save(out, default_blueprint=layout.blueprint([session.streams[n].spec.camera for n in colour], look_at, template is not None))
     log_world(rec)
     log_rig(rec, rig)
     log_procedure(rec, procedure)
@@ -101,7 +109,7 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
         have = ~np.ma.getmaskarray(idx)
         if settings.video == "h264":
             mp4 = encode_h264(session.frames(name), spec.fps, spec.width, spec.height, crf=settings.crf)
-            log_video(rec, spec.camera, mp4, frame[have], set_time[have], np.ma.getdata(idx)[have])
+            log_video(rec, layout.image(spec.camera), mp4, frame[have], set_time[have], np.ma.getdata(idx)[have])
         else:
             pick = have & (frame % settings.jpeg_every == 0)
             wanted = {int(i): j for j, i in enumerate(np.ma.getdata(idx)[pick])}
@@ -155,6 +163,15 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
         summary.logged.append("actions")
     else:
         summary.skipped.append("actions (no stages)")
+    if (a / actions_step.OUTPUT).exists():
+        if template is None:
+            summary.skipped.append(f"template (none registered under {template_dir(procedure)}, or this session is it)")
+        else:
+            acts = json.loads((a / actions_step.OUTPUT).read_text(encoding="utf-8"))["actions"]
+            X, src = align_template(template, acts, T)
+            log_template_hand(rec, X, frame, set_time)
+            summary.logged.append("template hand")
+            summary.logged += _log_template_videos(rec, template, src, frame, set_time, settings.crf)
     events = session.path / "events.jsonl"
     if events.exists():
         log_events(rec, read_events(events), sets.time_ns)
@@ -164,6 +181,61 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
     progress(total, total)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def align_template(template: Template, actions: list[dict], T: int) -> tuple[np.ndarray, np.ndarray]:
+    """The template's hand time-aligned to the session's actions: ``(T, 21, 3)`` metres (NaN outside
+    actions the template has) and ``(T,)`` the template frame set shown at each frame set (-1: none).
+    Each template action is stretched linearly over the session's action."""
+    X = np.full((T, 21, 3), np.nan)
+    src = np.full(T, -1, np.int64)
+    for act in actions:
+        k = int(act["action"])
+        if k not in template.actions:
+            continue
+        s, e = int(act["start_set"]), min(int(act["end_set"]), T - 1)
+        n = e - s + 1
+        joints = template.joints[k]
+        pos = np.linspace(0.0, len(joints) - 1, n)
+        X[s : e + 1] = resample(joints, n)
+        src[s : e + 1] = template.actions[k]["start_set"] + np.round(pos).astype(np.int64)
+    return X, src
+
+
+def _log_template_videos(rec: rr.RecordingStream, template: Template, src: np.ndarray, frame: np.ndarray, set_time: np.ndarray, crf: int) -> list[str]:
+    """The template session's camera videos, time-aligned, at half size, as ``template/cams/<cam>/image``."""
+    try:
+        tsession = open_session(template.session)
+    except AsmcheckError as exc:
+        logger.warning("template videos left out: %s", exc.message)
+        return []
+    tsets = read_frame_sets(tsession.analysis_dir / sync_step.OUTPUT)
+    shown = np.flatnonzero(src >= 0)
+    out = []
+    for name, info in tsession.streams.items():
+        if info.spec.kind != "colour":
+            continue
+        idx = tsets.frame_index[name]
+        cam_frame = np.where(np.ma.getmaskarray(idx)[src[shown]], -1, np.ma.getdata(idx)[src[shown]])
+        keep = cam_frame >= 0
+        if not keep.any():
+            continue
+        need = cam_frame[keep]
+        w, h = info.spec.width // 2, info.spec.height // 2
+
+        def frames(need=need, name=name, w=w, h=h):
+            cache: dict[int, np.ndarray] = {}
+            runs = np.split(need, np.flatnonzero(np.diff(need) < 0) + 1)  # non-decreasing runs (one per action)
+            for run_ in runs:
+                lo, hi = int(run_.min()), int(run_.max())
+                cache = {lo + i: cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for i, f in enumerate(tsession.frames(name, lo, hi + 1))}
+                for i in run_:
+                    yield cache[int(i)]
+
+        mp4 = encode_h264(frames(), info.spec.fps, w, h, crf=crf)
+        log_video(rec, layout.template_image(info.spec.camera), mp4, frame[shown][keep], set_time[shown][keep], np.arange(int(keep.sum())))
+        out.append(f"template {name} video")
+    return out
 
 
 def run(ctx: StepContext) -> list[str]:
@@ -190,11 +262,17 @@ def _inputs(session: Session) -> list[Path]:
     return files
 
 
+def _template_stamp(procedure: Procedure) -> list[int] | None:
+    """Size and mtime of the procedure's template (a new template rewrites the recording)."""
+    path = template_dir(procedure) / "template.json"
+    return [path.stat().st_size, path.stat().st_mtime_ns] if path.exists() else None
+
+
 STEP = Step(
     name="review",
     help="everything above, as one Rerun recording (analysis/review.rrd) with the default layout",
     outputs=(OUTPUT,),
     inputs=_inputs,
-    settings=lambda proc: {**asdict(proc.settings.review), "rerun": rr.__version__},
+    settings=lambda proc: {**asdict(proc.settings.review), "rerun": rr.__version__, "template": _template_stamp(proc)},
     run=run,
 )

@@ -9,6 +9,8 @@ Entity paths mirror the station::
     world/cams/<cam>_depth         the Kinect depth as a point cloud (its own, downscaled pinhole)
     world/fixture, world/areas/<id>  the work areas as boxes, static
     world/hand/<slot>              the fused 3D hand (right hand: slot 0), coloured by per-joint quality
+    world/template/hand            the standard template's hand for the current action, time-aligned
+    template/cams/<cam>/image      the template session's video of the current action, time-aligned
     stages/<view>, stages/consensus, stages/active   stage time series
     actions                        the current action, as a text log at its start and end
     events                         events.jsonl (prompts, faults, operator keys) as a text log
@@ -69,6 +71,14 @@ def area(area_id: int) -> str:
 
 
 FIXTURE = "world/fixture"
+TEMPLATE_HAND = "world/template/hand"  # the standard template's hand, time-aligned to the session's actions
+
+
+def template_image(name: str) -> str:
+    """``template/cams/<name>/image``: the template session's video of the current action."""
+    return f"template/cams/{name}/image"
+
+
 STAGES = "stages"
 ACTIONS = "actions"
 EVENTS = "events"
@@ -79,7 +89,7 @@ def stage_series(name: str) -> str:
     return f"{STAGES}/{name}"
 
 
-def blueprint(cameras: Sequence[str], look_at_m: Sequence[float] | None = None) -> rrb.Blueprint:
+def blueprint(cameras: Sequence[str], look_at_m: Sequence[float] | None = None, template: bool = False) -> rrb.Blueprint:
     """Three camera views across the top, the 3D view in the middle, stages and logs below.
 
     ``look_at_m`` (world frame, metres; e.g. the fixture) is where the 3D view looks from the
@@ -89,9 +99,14 @@ def blueprint(cameras: Sequence[str], look_at_m: Sequence[float] | None = None) 
     if look_at_m is not None:
         x, y, z = (float(v) for v in look_at_m)
         eye = rrb.EyeControls3D(position=[x, y + 0.9, z - 0.55], look_target=[x, y, z], eye_up=[0.0, 0.0, -1.0])  # world up is -z
+    rows = [rrb.Horizontal(*(rrb.Spatial2DView(origin=cam(c), name=c, contents=["$origin/image", "$origin/keypoints"]) for c in cameras))]
+    shares = [2.0]
+    if template:
+        rows.append(rrb.Horizontal(*(rrb.Spatial2DView(origin=f"template/cams/{c}", name=f"template {c}") for c in cameras)))
+        shares.append(1.2)
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.Horizontal(*(rrb.Spatial2DView(origin=cam(c), name=c, contents=["$origin/image", "$origin/keypoints"]) for c in cameras)),
+            *rows,
             rrb.Spatial3DView(origin="world", name="3D", eye_controls=eye),
             rrb.Horizontal(
                 rrb.TimeSeriesView(origin=STAGES, name="stages"),
@@ -99,7 +114,7 @@ def blueprint(cameras: Sequence[str], look_at_m: Sequence[float] | None = None) 
                 rrb.TextLogView(origin=EVENTS, name="events"),
                 column_shares=[2, 1, 1],
             ),
-            row_shares=[2, 3, 1.5],
+            row_shares=[*shares, 3.0, 1.5],
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),

@@ -73,8 +73,8 @@ def log_procedure(rec: rr.RecordingStream, procedure: Procedure) -> None:
         rec.log(layout.area(a.id), rr.Boxes3D(centers=[a.center_m], sizes=[a.size_m], labels=[f"{a.id}: {a.name}"], colors=[(120, 170, 230)]), static=True)
 
 
-def log_video(rec: rr.RecordingStream, camera: str, mp4: bytes, frame: np.ndarray, time_ns: np.ndarray, video_frame: np.ndarray) -> None:
-    """A camera stream as an embedded MP4, with a frame reference per frame set.
+def log_video(rec: rr.RecordingStream, path: str, mp4: bytes, frame: np.ndarray, time_ns: np.ndarray, video_frame: np.ndarray) -> None:
+    """A camera stream as an embedded MP4 at entity ``path`` (e.g. ``world/cams/<cam>/image``), with a frame reference per frame set.
 
     Parameters
     ----------
@@ -86,9 +86,9 @@ def log_video(rec: rr.RecordingStream, camera: str, mp4: bytes, frame: np.ndarra
         ``(T,)`` index of that frame in the video.
     """
     asset = rr.AssetVideo(contents=mp4, media_type="video/mp4")
-    rec.log(layout.image(camera), asset, static=True)
+    rec.log(path, asset, static=True)
     pts = asset.read_frame_timestamps_nanos()
-    rec.send_columns(layout.image(camera), indexes=_times(frame, time_ns), columns=rr.VideoFrameReference.columns_nanos(pts[video_frame]))
+    rec.send_columns(path, indexes=_times(frame, time_ns), columns=rr.VideoFrameReference.columns_nanos(pts[video_frame]))
 
 
 def log_jpeg_frames(rec: rr.RecordingStream, camera: str, jpegs: Sequence[bytes], frame: np.ndarray, time_ns: np.ndarray) -> None:
@@ -218,3 +218,19 @@ def log_events(rec: rr.RecordingStream, events: Sequence[dict], set_time_ns: np.
     text = [e["kind"] + "".join(f" {k}={v}" for k, v in e.items() if k not in ("kind", "host_time_ns")) for e in events]
     level = ["WARN" if any(w in e["kind"] for w in ("fault", "drop", "error", "abort")) else "INFO" for e in events]
     rec.send_columns(layout.EVENTS, indexes=_times(frame, np.maximum(t - set_time_ns[0], 0)), columns=rr.TextLog.columns(text=text, level=level))
+
+
+TEMPLATE_COLOUR = (220, 60, 220)
+
+
+def log_template_hand(rec: rr.RecordingStream, X: np.ndarray, frame: np.ndarray, time_ns: np.ndarray) -> None:
+    """The template's 3D hand, time-aligned to the session's actions: ``(T, 21, 3)`` metres (NaN outside actions)."""
+    check_shape("X", X, (len(frame), 21, 3))
+    ok = np.all(np.isfinite(X), axis=-1)
+    ids = np.broadcast_to(np.arange(21), ok.shape)[ok]
+    rec.send_columns(
+        layout.TEMPLATE_HAND,
+        indexes=_times(frame, time_ns),
+        columns=rr.Points3D.columns(positions=X[ok], keypoint_ids=ids, class_ids=np.full(len(ids), layout.HAND_CLASS)).partition(ok.sum(axis=1)),
+    )
+    rec.log(layout.TEMPLATE_HAND, rr.Points3D.from_fields(radii=0.004, colors=[TEMPLATE_COLOUR]), static=True)

@@ -180,3 +180,50 @@ def test_web_viewer_renders_in_headless_chromium(analysed: Path, tmp_path: Path)
     keep = Path(REPO / "out" / "test-screenshots")
     keep.mkdir(parents=True, exist_ok=True)
     shutil.copy(png, keep / "review_viewer.png")
+
+
+def _write_actions(session: Path, T: int, cuts: list[int]) -> list[dict]:
+    """Give a session an actions.json with every action once, at these frame-set boundaries."""
+    import json
+
+    acts = [{"action": k, "name": f"action {k}", "start_set": cuts[k - 1], "end_set": cuts[k], "start_ns": 0, "end_ns": 0, "flags": []} for k in range(1, 6)]
+    (session / "analysis" / "actions.json").write_text(json.dumps({"actions": acts, "missing": [], "flags": []}))
+    return acts
+
+
+def test_template_beside_the_session(analysed: Path, tmp_path: Path) -> None:
+    from analysis.templates import add_template, load_template
+    from recorder.config import load_procedure
+    from recorder.session import open_session
+    from review.build import align_template, write_review
+
+    proc = load_procedure(overrides=[f'templates.dir="{tmp_path / "templates"}"'])
+    with pytest.raises(AsmcheckError, match="not a correct assembly"):
+        add_template(analysed, proc)  # the tiny stage model found no transitions: no complete assembly
+    template_session, session = tmp_path / "template", tmp_path / "session"
+    shutil.copytree(analysed, template_session)
+    shutil.copytree(analysed, session)
+    T = len(read_keypoints3d(analysed / "analysis" / "keypoints3d.parquet")["X"])
+    _write_actions(template_session, T, [0, 20, 40, 60, 80, T - 1])
+    acts = _write_actions(session, T, [5, 30, 45, 70, 90, T - 3])
+    template = add_template(template_session, proc)
+    assert load_template(proc).actions.keys() == {1, 2, 3, 4, 5}
+    with pytest.raises(AsmcheckError, match="exists; pass --force"):
+        add_template(template_session, proc)
+    X, src = align_template(template, acts, T)
+    for a in acts:  # each template action stretched over the session's action, ends on ends
+        k, s, e = a["action"], a["start_set"], a["end_set"]
+        np.testing.assert_array_equal(X[s], template.joints[k][0])
+        np.testing.assert_array_equal(X[e], template.joints[k][-1])
+        assert src[s] == template.actions[k]["start_set"] and src[e] == template.actions[k]["end_set"]
+    assert np.all(np.isnan(X[:5])) and np.all(src[:5] == -1)
+    out = tmp_path / "with_template.rrd"
+    summary = write_review(open_session(session), proc, out)
+    assert "template hand" in summary.logged and "template kinect video" in summary.logged
+    store = _store(out)
+    frames, positions = _column(store, "/world/template/hand", "Points3D:positions")
+    assert frames.tolist() == list(range(T))
+    got = np.array(positions[50], float).reshape(-1, 3)
+    np.testing.assert_allclose(got, X[50][np.all(np.isfinite(X[50]), axis=1)], atol=1e-6)
+    frames, _ = _column(store, "/template/cams/kinect/image", "VideoFrameReference:timestamp")
+    assert frames.min() == 5 and frames.max() <= T - 3

@@ -82,6 +82,9 @@ def test_recording_holds_the_session_and_its_analysis(analysed: Path) -> None:
         np.testing.assert_allclose(logged[t], expected, atol=1e-6)
         n_valid += len(expected)
     assert n_valid > 0
+    times, _ = _column(store, "/world/hand/0", "Points3D:positions", index="time")  # the same rows on the time timeline
+    expected_ns = (sets.time_ns - sets.time_ns[0]).astype("timedelta64[ns]")
+    np.testing.assert_array_equal(np.sort(times.astype("timedelta64[ns]")), expected_ns)
     _, ids = _column(store, "/world/hand/0", "Points3D:keypoint_ids")
     assert all(len(i) == len(p) for i, p in zip(ids, positions, strict=True))
     # stage series equal stages.parquet

@@ -179,7 +179,7 @@ def log_actions(rec: rr.RecordingStream, actions: dict, frame_time_ns: np.ndarra
     for a in actions.get("actions", []):
         flags = f" [{', '.join(a['flags'])}]" if a.get("flags") else ""
         rows.append((a["start_set"], f"action {a['action']} ({a.get('name', '')}) starts: {a.get('start_from', '')}{flags}", "INFO"))
-        rows.append((a["end_set"], f"action {a['action']} ends (stage {a.get('to_stage', '?')} confirmed)", "INFO"))
+        rows.append((a["end_set"], f"action {a['action']} ends (the next stage begins)", "INFO"))
     last = len(frame_time_ns) - 1
     rows += [(last, f, "WARN") for f in actions.get("flags", [])]
     if not rows:

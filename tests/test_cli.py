@@ -33,7 +33,8 @@ def test_help_lists_built_commands() -> None:
 
     from asmcheck.cli import app
 
-    assert sorted(typer.main.get_command(app).commands) == ["analyze", "bench", "calibrate", "eval", "export", "import", "info", "review", "simulate", "template", "train"]
+    built = ["analyze", "bench", "calibrate", "eval", "export", "import", "info", "review", "simulate", "template", "train"]
+    assert sorted(typer.main.get_command(app).commands) == built
     result = run("--help")
     assert result.returncode == 0
     commands = result.stdout[result.stdout.index("Commands") :]

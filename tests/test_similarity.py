@@ -80,8 +80,12 @@ def test_normalisation_invariances() -> None:
     assert f.shape == (norm.frames, 63) and mask.all()
     a = np.radians(35)
     R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-    moved = 1.3 * (m @ R.T) + [1.0, -2.0, 0.5]  # rotated, scaled, moved
-    np.testing.assert_allclose(features(moved, norm)[0], f, atol=1e-4)
+    shifted = 1.3 * m + np.array([1.0, -2.0, 0.5])  # scaled and moved: the default drops both
+    np.testing.assert_allclose(features(shifted, norm)[0], f, atol=1e-4)
+    turned = Normalisation(rotate=True)  # the palm frame also drops the orientation
+    moved = 1.3 * (m @ R.T) + np.array([1.0, -2.0, 0.5])
+    np.testing.assert_allclose(features(moved, turned)[0], features(m, turned)[0], atol=1e-4)
+    assert not np.allclose(features(moved, norm)[0], f, atol=1e-2)  # without it, orientation counts
     padded, pmask = features(m, Normalisation(frame="wrist", scale=False, rotate=False, length="pad", frames=100))
     assert pmask.sum() == 40 and np.all(padded[40:] == 0) and np.allclose(padded[:40, :3], 0)  # wrist row is zero
     gappy = m.copy()

@@ -735,6 +735,20 @@ def bench_stages(
         typer.echo(line)
 
 
+@bench_app.command("similarity")
+def bench_similarity(
+    model: Annotated[Path, typer.Option(help="A folder written by `asmcheck train similarity`.")],
+    data: DataOpt,
+    pairs: Annotated[int, typer.Option(help="Pairs to score.")] = 2000,
+    seed: SeedOpt = 0,
+) -> None:
+    """Similarity: pairs scored per second (model vs DTW, same pairs) and the training step time of both configurations."""
+    from analysis.bench import similarity_benchmark, similarity_lines
+
+    for line in similarity_lines(similarity_benchmark(model, _load_motions(data), pairs, seed)):
+        typer.echo(line)
+
+
 @bench_app.command("review")
 def bench_review(
     session: Annotated[

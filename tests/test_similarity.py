@@ -146,5 +146,8 @@ def test_train_and_eval_similarity_commands(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     first = r.stdout.splitlines()[0]
     assert first.startswith("accuracy: ") and 0.0 <= float(first.split()[1]) <= 1.0 and "DTW" in r.stdout
+    r = asm("bench", "similarity", "--model", str(tmp_path / "model"), "--data", f"fpha:{tmp_path / 'fpha'}", "--pairs", "40")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[-1].startswith("similarity: ") and "DTW baseline" in r.stdout
     r = asm("eval", "similarity", "--data", f"fpha:{tmp_path / 'nowhere'}")
     assert r.returncode == 2 and "not a folder" in r.stderr

@@ -17,7 +17,8 @@ demo: setup
 	$(BIN)/asmcheck simulate $(DEMO)/session --seed 1 --scale 0.5 --duration 16
 	$(BIN)/asmcheck analyze $(DEMO)/session --set settings.keypoints.detection_confidence=0.5
 	$(BIN)/asmcheck export $(DEMO)/session --csv $(DEMO)/keypoints3d.csv
-	@echo "demo: simulated session and its analysis in $(DEMO)/session (3D keypoints: $(DEMO)/keypoints3d.csv)"
+	@echo "demo: simulated session and its analysis in $(DEMO)/session (3D keypoints: $(DEMO)/keypoints3d.csv;"
+	@echo "      Rerun recording: $(DEMO)/session/analysis/review.rrd, open it with: $(BIN)/asmcheck review $(DEMO)/session --serve)"
 
 lint: setup
 	$(BIN)/ruff check .

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -22,6 +23,7 @@ from analysis.keypoints3d import read_keypoints3d
 from analysis.stages import OUTPUT as STAGES
 from analysis.stages import TRANSITIONS, read_stages
 from recorder.config import Procedure, WorkArea
+from recorder.errors import SessionError
 
 OUTPUT = "actions.json"
 PALM = [0, 5, 9, 13, 17]
@@ -114,3 +116,14 @@ def run(ctx: StepContext) -> list[str]:
     lines = [f"{len(result['actions'])} actions: " + ", ".join(f"{a['action']} [{a['start_set']}, {a['end_set']}]" for a in result["actions"])]
     lines += [f"  FLAG {f}" for f in result["flags"]]
     return lines
+
+
+def read_actions(session_path: Path) -> dict:
+    """``SESSION/analysis/actions.json`` (``actions``, ``missing``, ``flags``)."""
+    path = Path(session_path) / "analysis" / OUTPUT
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SessionError(path, "missing: analyse the session with stage models first (`asmcheck analyze`)") from None
+    except json.JSONDecodeError as exc:
+        raise SessionError(path, f"not valid JSON ({exc})") from None

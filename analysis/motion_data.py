@@ -10,7 +10,6 @@ finger), converted here at load time.
 from __future__ import annotations
 
 import io
-import json
 import logging
 import re
 from dataclasses import dataclass
@@ -124,13 +123,8 @@ def session_actions(session_path: Path) -> list[Motion]:
     from analysis.keypoints3d import OUTPUT, read_keypoints3d
 
     session_path = Path(session_path)
-    a = session_path / "analysis"
-    path = a / actions_step.OUTPUT
-    try:
-        acts = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AsmcheckError(path, "missing: analyse the session (with stage models) first") from None
-    X = read_keypoints3d(a / OUTPUT)["X"]
+    acts = actions_step.read_actions(session_path)
+    X = read_keypoints3d(session_path / "analysis" / OUTPUT)["X"]
     return [
         Motion(X[act["start_set"] : act["end_set"] + 1], str(act["action"]), session_path.name, f"{session_path}#action{act['action']}")
         for act in acts.get("actions", [])

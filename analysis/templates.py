@@ -55,10 +55,7 @@ def add_template(session_path: Path, procedure: Procedure, root: Path | None = N
     session_path = Path(session_path).resolve()
     a = session_path / "analysis"
     path = a / actions_step.OUTPUT
-    try:
-        acts = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AsmcheckError(path, "missing: analyse the session with stage models first (`asmcheck analyze`)") from None
+    acts = actions_step.read_actions(session_path)
     ids = [act["action"] for act in acts.get("actions", [])]
     expected = [act.id for act in procedure.actions]
     if ids != expected or acts.get("flags"):

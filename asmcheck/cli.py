@@ -84,14 +84,21 @@ def info(
     rig: RigOpt = None,
     settings: Annotated[list[str] | None, typer.Option("--set", help="Override one setting, KEY=VALUE (repeatable).", show_default=False)] = None,
 ) -> None:
-    """Show the installation (versions, OpenCV build, rig, procedure, settings, analysis steps), or describe a SESSION."""
+    """Show the installation (versions, OpenCV build, rig, procedure, settings, analysis steps), or describe a SESSION.
+
+    With a SESSION: its status and per-stream frame, drop and miss counts; exit code 0 when it is
+    complete, 1 when it is incomplete (the writer died) or was aborted.
+    """
     from recorder.config import load_procedure, settings_table
     from recorder.rig import default_rig_path, load_rig
 
     if session is not None:
         from recorder.session import open_session, session_summary
 
-        typer.echo("\n".join(session_summary(open_session(session))))
+        opened = open_session(session)
+        typer.echo("\n".join(session_summary(opened)))
+        if not opened.complete:
+            raise typer.Exit(1)
         return
     typer.echo(f"asmcheck {_version('asmcheck')}  (Python {sys.version.split()[0]}, {sys.platform})")
     typer.echo("packages:")
@@ -127,6 +134,138 @@ def info(
     from analysis.pipeline import STEPS
 
     typer.echo("analysis steps: " + " -> ".join(s.name for s in STEPS))
+
+
+@app.command()
+def record(
+    session: Annotated[Path, typer.Argument(help="New SESSION folder to record into (must not exist or be empty).", show_default=False)],
+    source: Annotated[
+        str,
+        typer.Option(
+            help="sim (the simulated station, live) | replay:SESSION (a recorded session as a live source) | devices, "
+            "e.g. kinect,webcam:0,webcam:1 (webcam:N=CAMERA names the rig camera)."
+        ),
+    ] = "sim",
+    duration: Annotated[
+        float | None, typer.Option(help="Stop after this many seconds (default: when stopped or the assembly is complete).", show_default=False)
+    ] = None,
+    no_guidance: Annotated[bool, typer.Option("--no-guidance", help="Record unattended: no prompts, no keys (tests, unattended stations).")] = False,
+    live: Annotated[bool, typer.Option(help="Live analysis on a decimated stream: the hand entering an area and stage changes move the prompts on.")] = False,
+    stage_models: Annotated[
+        Path | None, typer.Option(help="With --live: stage models (from `asmcheck train stages`) for live stage changes.", show_default=False)
+    ] = None,
+    rerun: Annotated[
+        bool, typer.Option("--rerun", help="Stream the views, prompts and live stage to a Rerun viewer on loopback (connects to one, or starts one).")
+    ] = False,
+    rerun_port: Annotated[int, typer.Option(help="Port of the live Rerun viewer.")] = 9876,
+    rerun_bind: Annotated[str, typer.Option(help="Address a started viewer listens on (loopback unless you ask).")] = "127.0.0.1",
+    calibration: Annotated[
+        bool,
+        typer.Option(
+            "--calibration", help="Calibration capture: also save a still chessboard set to SESSION/captures/<camera>/ (what `asmcheck calibrate` reads)."
+        ),
+    ] = False,
+    pattern: Annotated[str, typer.Option(help="With --calibration: inner corners of the board, COLSxROWS.")] = "9x6",
+    board_views: Annotated[int | None, typer.Option(help="With --calibration: views that must see the board (default: all).", show_default=False)] = None,
+    fps: Annotated[float, typer.Option(help="Frame rate of the devices.")] = 30.0,
+    scale: Annotated[float, typer.Option(help="--source sim: image scale (1 = full size; the default keeps up in real time here).")] = 0.25,
+    seed: Annotated[int, typer.Option(help="--source sim: scene and noise randomness.")] = 0,
+    operator: Annotated[int, typer.Option(help="--source sim: simulated operator.")] = 0,
+    deviation: Annotated[str, typer.Option(help="--source sim: none | skip-stage | swap-order | wrong-motion | incomplete | rework")] = "none",
+    loop: Annotated[bool, typer.Option(help="--source sim or replay: start again at the end (for long runs).")] = False,
+    station: Annotated[str, typer.Option(help="Free text naming the station, stored in session.json.")] = "",
+    min_free_mb: Annotated[float, typer.Option(help="Stop cleanly when free disk space falls below this (MB).")] = 500.0,
+    queue_s: Annotated[float, typer.Option(help="Writer queue per stream, seconds of frames (a slow disk drops frames beyond it).")] = 0.5,
+    procedure: ProcedureOpt = None,
+    rig: RigOpt = None,
+) -> None:
+    """Record a session at the station: synchronised streams to disk, operator prompts, optional live view.
+
+    Start: the command starts recording at once. Stop: Ctrl-C, SIGTERM, `q` + Enter, --duration, or
+    "Assembly complete". With guidance and without --live, Enter moves the prompts on. Every way of
+    stopping finalises the session; `asmcheck info SESSION` then shows its frame and drop counts.
+    """
+    import signal
+
+    from recorder.capture import Recorder, RecordOptions, TerminalKeys
+    from recorder.config import load_procedure
+    from recorder.rig import default_rig, load_rig
+    from recorder.session import ensure_new_session_dir, open_session, session_summary
+    from recorder.sim.station import SimOptions
+    from recorder.sources import build_sources
+
+    ensure_new_session_dir(session)
+    proc = load_procedure(procedure)
+    the_rig = default_rig() if rig is None else load_rig(rig)
+    sim_options = SimOptions(seed=seed, scale=scale, operator=operator, deviation=deviation, fps=fps)
+    sources, rec_rig = build_sources(source, the_rig, fps=fps, sim_options=sim_options, procedure=proc, loop=loop)
+    options = RecordOptions(
+        duration_s=duration,
+        min_free_mb=min_free_mb,
+        queue_s=queue_s,
+        station=station,
+        mode="calibration" if calibration else "assembly",
+        stop_when_complete=not calibration,
+    )
+    observers: list = []
+    viewer = None
+    recorder_ref: list = []
+
+    def on_event(record) -> None:
+        kind = record["kind"]
+        if kind == "prompt":
+            typer.secho(f">>> {record['text']}", bold=True)
+        elif kind in ("fault", "fault_cleared"):
+            typer.secho(f"asmcheck: {record['text']}", err=True, fg="yellow")
+        elif kind == "start":
+            typer.echo("recording: " + "; ".join(record["sources"]))
+        elif kind == "calibration_capture":
+            typer.echo(f"calibration capture {record['index']}: {', '.join(record['views'])}")
+
+    if calibration:
+        from recorder.calibration_capture import CalibrationCapture
+        from recorder.sim.calibration import parse_pattern
+
+        colour = {cam.name: cam.name for cam in rec_rig}
+        observers.append(
+            CalibrationCapture(
+                session / "captures",
+                colour,
+                parse_pattern(pattern),
+                board_views,
+                on_capture=lambda i, views: recorder_ref[0].event("calibration_capture", index=i, views=list(views)),
+            )
+        )
+    if live:
+        from analysis.live import LiveAnalysis
+
+        observers.append(LiveAnalysis(rec_rig, proc, stage_models=stage_models, tap_fps=options.tap_fps, fps=fps))
+    if rerun:
+        from review.live import LiveView, start_viewer
+
+        viewer = start_viewer(rerun_bind, rerun_port)
+        if viewer.web_url:
+            typer.echo(f"live view: open {viewer.web_url}")
+        observers.append(LiveView(rec_rig, proc, url=viewer.url))
+    recorder = Recorder(session, sources, rec_rig, proc, options, guide=not no_guidance and not calibration, observers=observers, on_event=on_event)
+    recorder_ref.append(recorder)
+    signal.signal(signal.SIGTERM, lambda *_: recorder.stop("SIGTERM"))
+    signal.signal(signal.SIGINT, lambda *_: recorder.stop("Ctrl-C"))
+    if not no_guidance and not calibration:
+        if sys.stdin is not None and sys.stdin.isatty():
+            typer.echo("Enter: next prompt   q + Enter: stop   Ctrl-C: stop" if not live else "q + Enter: stop   Ctrl-C: stop")
+        TerminalKeys(recorder, sys.stdin).start()
+    try:
+        recorder.run()
+    finally:
+        if viewer is not None and viewer.process is not None and viewer.web_url:
+            viewer.stop()  # a headless web server started for this session ends with it; a native window stays open
+    info_session = open_session(session)
+    typer.echo("\n".join(session_summary(info_session)))
+    if calibration:
+        typer.echo(f"calibrate with: asmcheck calibrate {session / 'captures'}")
+    if not info_session.complete:
+        raise typer.Exit(1)
 
 
 class _RichReporter:

@@ -26,6 +26,7 @@ import logging
 import math
 import os
 import platform
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -217,6 +218,8 @@ class SessionWriter:
         self._meta = meta
         self._streams = streams
         self._events = (path / "events.jsonl").open("a", encoding="utf-8")
+        self._lock = threading.Lock()
+        self._stream_extra: dict[str, dict[str, Any]] = {name: {} for name in streams}
         self._closed = False
 
     @classmethod
@@ -320,17 +323,43 @@ class SessionWriter:
         return index
 
     def record_drop(self, stream: str, count: int = 1) -> None:
-        """Count frames a source captured but could not write (e.g. a full queue)."""
-        self._streams[stream].dropped += count
+        """Count frames a source captured but could not write (e.g. a full queue); thread-safe."""
+        with self._lock:
+            self._streams[stream].dropped += count
+
+    def frames_written(self, stream: str) -> int:
+        """Frames written to a stream so far."""
+        return self._streams[stream].video.frames_written
 
     def event(self, kind: str, host_time_ns: int | None = None, **data: Any) -> None:
-        """Append one event (prompt, stage change, fault, ...) to ``events.jsonl``."""
+        """Append one event (prompt, stage change, fault, ...) to ``events.jsonl``; thread-safe."""
         record = {"host_time_ns": time.monotonic_ns() if host_time_ns is None else int(host_time_ns), "kind": kind, **data}
-        self._events.write(json.dumps(record) + "\n")
-        self._events.flush()
+        with self._lock:
+            self._events.write(json.dumps(record) + "\n")
+            self._events.flush()
 
-    def close(self, status: str = "complete") -> Path:
-        """Close every stream and mark the session ``complete`` (or ``aborted``)."""
+    def add_file(self, relative: str, data: bytes) -> Path:
+        """Store an extra file in the session (e.g. ``devices/kinect.calibration.json``), fsynced."""
+        target = self.path / relative
+        if target.resolve().parent != self.path.resolve() and self.path.resolve() not in target.resolve().parents:
+            raise ValueError(f"{relative!r} is outside the session")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with target.open("wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        return target
+
+    def set_stream_stats(self, stream: str, **stats: Any) -> None:
+        """Extra per-stream figures for ``session.json`` (missed frames, queue high-water, clock fit, ...)."""
+        with self._lock:
+            self._stream_extra[stream].update(stats)
+
+    def close(self, status: str = "complete", **meta: Any) -> Path:
+        """Close every stream and mark the session ``complete`` (or ``aborted``).
+
+        Keyword arguments are stored in ``session.json`` (e.g. ``stop_reason``, ``failed_streams``).
+        """
         if status not in ("complete", "aborted"):
             raise ValueError(f"status must be 'complete' or 'aborted', got {status!r}")
         if self._closed:
@@ -340,11 +369,13 @@ class SessionWriter:
             state.ts.flush()
             os.fsync(state.ts.fileno())
             state.ts.close()
-        self._events.close()
+        with self._lock:
+            self._events.close()
         streams = []
         for entry in self._meta["streams"]:
             state = self._streams[entry["name"]]
-            streams.append({**entry, "frames_written": state.video.frames_written, "frames_dropped": state.dropped})
+            streams.append({**entry, **self._stream_extra[entry["name"]], "frames_written": state.video.frames_written, "frames_dropped": state.dropped})
+        self._meta.update(meta)
         self._meta.update(status=status, end_time_utc=_now_utc(), streams=streams)
         _write_json_atomic(self.path / "session.json", self._meta)
         fsync_path(self.path)
@@ -658,10 +689,21 @@ def session_summary(session: Session) -> list[str]:
         dur = (ts.host_time_ns[-1] - ts.host_time_ns[0]) / 1e9 if len(ts) > 1 else 0.0
         rate = (len(ts) - 1) / dur if dur > 0 else float("nan")
         s = info.spec
+        entry = next((e for e in meta["streams"] if e.get("name") == info.name), {})
+        extra = ""
+        if "frames_missed" in entry:
+            extra = f"  missed {entry['frames_missed']}  late {entry.get('late_frames', 0)}"
+            extra += f"  queue max {entry.get('queue_high_water', 0)}/{entry.get('queue_size', '?')}"
+        if "clock" in entry and "drift_ppm" in entry["clock"]:
+            extra += f"  clock drift {entry['clock']['drift_ppm']:+.0f} ppm"
         lines.append(
             f"  {info.name:<14} {s.kind:<6} {s.width}x{s.height} {s.codec:<5} {len(ts):>6} frames  {dur:7.2f} s  "
-            f"{rate:5.1f} fps (nominal {s.fps:g})  dropped {info.frames_dropped}"
+            f"{rate:5.1f} fps (nominal {s.fps:g})  dropped {info.frames_dropped}{extra}"
         )
+        if entry.get("failed"):
+            lines.append(f"    FAILED: {entry['failed']}")
+    if meta.get("stop_reason"):
+        lines.append(f"stopped   {meta['stop_reason']}" + (f"  ({meta['error']})" if meta.get("error") else ""))
     lines += [f"  note: {p}" for p in session.problems]
     return lines
 

@@ -116,7 +116,9 @@ class SegmentedVideoWriter:
     def _open_segment(self) -> None:
         index = self.frames_written // self.segment_frames
         self._part = self.folder / (segment_name(self.stem, index) + ".part")
-        self._container = av.open(str(self._part), mode="w", format="matroska")
+        # flush_packets: every packet reaches the file as it is muxed, so a killed writer leaves the
+        # open segment readable up to its last frame (without it Matroska keeps the cluster in memory).
+        self._container = av.open(str(self._part), mode="w", format="matroska", options={"flush_packets": "1"})
         rate = round(self.fmt.fps) if float(self.fmt.fps).is_integer() else self.fmt.fps
         stream = self._container.add_stream(self.fmt.codec, rate=rate)
         stream.width = self.fmt.width

@@ -234,6 +234,43 @@ def build_simulation(options: SimOptions, procedure: Procedure | None = None, ri
     return Simulation(options, procedure, rig, station, timeline, renderer, start_ns, times, phases, device_offset_ns)
 
 
+class LiveSensor:
+    """One simulated camera as a live sensor: its own noise bank and generator, so each camera
+    can run in its own thread (``recorder.sources.SimSource``).
+
+    Parameters
+    ----------
+    sim
+        The planned simulation (scene, operator, rig).
+    name
+        Camera name in ``sim.rig``.
+    """
+
+    def __init__(self, sim: Simulation, name: str) -> None:
+        cam = sim.rig[name]
+        index = sim.rig.names.index(name)
+        self.sim = sim
+        self.name = name
+        self.rng = np.random.default_rng([sim.options.seed, 6, index])
+        self.bank = [_noise_pair(self.rng, (cam.height, cam.width, 3), 2.0) for _ in range(4)]
+        self.depth_bank = [self.rng.standard_normal((cam.height, cam.width), dtype=F32) for _ in range(4)] if cam.kind == "rgbd" else []
+        self.blur = 0.5 + 0.4 * sim.options.scale
+        self.count = 0
+
+    def capture(self, t_s: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """Render the camera at session time ``t_s``: BGR uint8 ``(H, W, 3)`` and, for the Kinect,
+        registered depth uint16 ``(H, W)`` mm (0 = invalid); ``None`` for a colour-only camera."""
+        view = self.sim.renderer.render(self.name, t_s)
+        up, down = self.bank[self.count % 4]
+        image = cv2.subtract(cv2.add(cv2.GaussianBlur(view.layer.colour, (0, 0), self.blur), up), down)
+        depth = None
+        if self.depth_bank:
+            renderer = self.sim.renderer.views[self.name]
+            depth = sensor_depth(renderer, view.layer, self.depth_bank[(self.count * 5 + 1) % 4], self.rng, self.sim.options.scale)
+        self.count += 1
+        return image, depth
+
+
 def simulate_session(
     out: str | Path,
     options: SimOptions,

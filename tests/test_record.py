@@ -1,0 +1,387 @@
+"""The recorder: sources (sim, replay, Kinect and webcam stand-ins), clock alignment, writers, guidance and faults."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import namedtuple
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO, depth_frame, small_rig, write_session
+from device_fakes import KinectDevice, WebcamDevice, make_cv2, make_pyk4a
+
+from recorder.capture import Recorder, RecorderError, RecordOptions
+from recorder.clock import ClockAligner, IntervalMonitor
+from recorder.config import load_procedure
+from recorder.guidance import ASSEMBLY_COMPLETE, RECORDING_INITIATED, Guide, Trigger
+from recorder.rig import Camera, Rig
+from recorder.session import SessionWriter, open_session
+from recorder.sources import KinectSource, ReplaySource, SimClock, SourceError, WebcamSource, build_sources
+
+ASMCHECK = [sys.executable, "-m", "asmcheck"]
+NS = 1_000_000_000
+Usage = namedtuple("Usage", "total used free")
+
+
+def kinect_rig() -> Rig:
+    """Kinect colour at 720p (a real Kinect resolution) and two tiny webcams."""
+    small = small_rig()
+    K = np.array([[600.0, 0, 640], [0, 600.0, 360], [0, 0, 1]])
+    kinect = Camera("kinect", "rgbd", 1280, 720, K, np.zeros(5), np.eye(3), np.zeros(3))
+    return Rig((kinect, small["left"], small["right"]), "kinect", source="tests")
+
+
+def events(path: Path) -> list[dict]:
+    return [json.loads(line) for line in (path / "events.jsonl").read_text().splitlines()]
+
+
+def quick(**kw) -> RecordOptions:
+    base = {"min_free_mb": 1.0, "stall_s": 1.0, "tap_fps": 10.0}
+    base.update(kw)
+    return RecordOptions(**base)
+
+
+# --- clock ------------------------------------------------------------------------------------
+
+
+def test_clock_aligner_follows_a_drifting_device_clock() -> None:
+    """15 minutes at 30 fps, 300 ppm drift (270 ms over the run), 2-20 ms latency: capture times within 3 ms."""
+    rng = np.random.default_rng(1)
+    n = 15 * 60 * 30
+    capture_host = 5 * NS + np.arange(n) * (NS // 30)
+    device = 77 * NS + np.rint((capture_host - capture_host[0]) * (1 - 300e-6)).astype(np.int64)
+    arrival = capture_host + (2e6 + rng.exponential(6e6, n)).astype(np.int64)
+    aligner = ClockAligner()
+    mapped = np.array([aligner.add(int(d), int(a)) for d, a in zip(device, arrival)])
+    err = (mapped - capture_host) / 1e6  # ms; the constant smallest latency (2 ms) cannot be observed
+    assert abs(np.median(err[300:]) - 2.0) < 1.0
+    assert np.abs(err[300:] - 2.0).max() < 3.0
+    assert np.all(np.diff(mapped) > 0) and np.all(mapped <= arrival)
+    assert abs(aligner.summary()["drift_ppm"] - 300.0 / (1 - 300e-6)) < 5.0
+    naive = (arrival - capture_host) / 1e6  # host arrival stamps: jitter of the latency itself
+    assert np.std(err[300:]) < np.std(naive) / 3
+
+
+def test_interval_monitor_counts_missed_and_late() -> None:
+    mon = IntervalMonitor(period_ns=33_333_333)
+    times = [0, 33, 67, 100, 167, 200, 245, 367]  # ms: one missed (100->167), a late one (200->245), three missed (245->367)
+    missed = [mon.observe(t * 1_000_000) for t in times]
+    assert missed == [0, 0, 0, 0, 1, 0, 0, 3]
+    assert (mon.missed, mon.late, mon.gaps) == (4, 1, 2)
+
+
+# --- guidance ---------------------------------------------------------------------------------
+
+
+def test_guide_prompts_follow_areas_and_stages() -> None:
+    said: list[str] = []
+    proc = load_procedure()
+    guide = Guide(proc, lambda text, data: said.append(text))
+    guide.begin()
+    assert said == [proc.actions[0].prompt]
+    assert not guide.handle(Trigger("area", proc.actions[1].area))  # the wrong area does nothing
+    assert guide.handle(Trigger("area", proc.actions[0].area))
+    assert said[-1] == RECORDING_INITIATED
+    assert not guide.handle(Trigger("stage", 4))  # not this action's next stage
+    assert guide.handle(Trigger("stage", proc.actions[0].to_stage))
+    assert said[-1].startswith("Action recording complete, please proceed to Area 2")
+    for _ in range(2 * len(proc.actions) - 2):
+        guide.handle(Trigger("key"))
+    assert said[-1] == ASSEMBLY_COMPLETE and guide.done
+    assert len(said) == 2 * len(proc.actions) + 1
+
+
+# --- sources ---------------------------------------------------------------------------------
+
+
+def test_sim_source_records_a_complete_session(tmp_path: Path) -> None:
+    out = tmp_path / "sim"
+    r = subprocess.run(
+        [*ASMCHECK, "record", str(out), "--source", "sim", "--duration", "3", "--no-guidance"], capture_output=True, text=True, cwd=tmp_path, timeout=120
+    )
+    assert r.returncode == 0, r.stderr
+    info = subprocess.run([*ASMCHECK, "info", str(out)], capture_output=True, text=True, timeout=60)
+    assert info.returncode == 0 and "status    complete" in info.stdout
+    session = open_session(out)
+    assert set(session.streams) == {"kinect", "kinect_depth", "left", "right"}
+    for name in session.streams:
+        assert session.frame_count(name) >= 30, name
+    meta = json.loads((out / "session.json").read_text())
+    kinect = next(s for s in meta["streams"] if s["name"] == "kinect")
+    assert kinect["clock"]["pairs"] == kinect["frames_written"]
+    assert meta["stop_reason"] == "duration reached"
+    kinds = [e["kind"] for e in events(out)]
+    assert kinds[0] == "start" and kinds[-1] == "stop" and "prompt" not in kinds
+
+
+def test_replay_keeps_frames_timing_and_device_clock(tmp_path: Path) -> None:
+    original = open_session(write_session(tmp_path / "orig", n_frames=45))
+    clock = SimClock()
+    sources = [ReplaySource(original, cam, clock) for cam in ("kinect", "left", "right")]
+    Recorder(tmp_path / "replayed", sources, original.rig(), original.procedure(), quick(), guide=False).run()
+    replayed = open_session(tmp_path / "replayed")
+    assert replayed.complete
+    meta = json.loads((tmp_path / "replayed" / "session.json").read_text())
+    assert meta["stop_reason"] == "end of the sources" and meta["failed_streams"] == []
+    for name, info in original.streams.items():
+        assert replayed.frame_count(name) == 45
+        a, b = original.timestamps(name), replayed.timestamps(name)
+        # relative timing kept to within scheduling jitter; device times passed through unchanged
+        assert np.abs(np.diff(b.host_time_ns) - np.diff(a.host_time_ns)).max() < 15e6
+        np.testing.assert_array_equal(b.device_time_ns, a.device_time_ns)
+        if info.spec.kind == "depth":
+            for i, frame in enumerate(replayed.frames(name)):
+                np.testing.assert_array_equal(frame, depth_frame(info.spec, i))
+
+
+def test_replay_loop_runs_past_the_end(tmp_path: Path) -> None:
+    original = open_session(write_session(tmp_path / "orig", n_frames=15))
+    clock = SimClock()
+    sources = [ReplaySource(original, cam, clock, preload_s=0.5) for cam in ("kinect", "left", "right")]
+    Recorder(tmp_path / "looped", sources, original.rig(), original.procedure(), quick(duration_s=1.5), guide=False).run()
+    looped = open_session(tmp_path / "looped")
+    assert looped.complete
+    assert looped.frame_count("left") > 30  # 1.5 s at 30 fps from a 0.5 s loop
+    assert np.all(np.diff(looped.timestamps("kinect").device_time_ns) > 0)
+
+
+def test_kinect_source_with_the_pyk4a_stand_in(tmp_path: Path) -> None:
+    device = KinectDevice(drift_ppm=300.0)
+    sdk = make_pyk4a([device])
+    rig = kinect_rig()
+    source = KinectSource("kinect", 0, 30, resolution="720P", sdk=sdk)
+    Recorder(tmp_path / "k", [source], rig, load_procedure(), quick(duration_s=1.5), guide=False).run()
+    session = open_session(tmp_path / "k")
+    assert session.complete
+    n = session.frame_count("kinect")
+    assert n >= 30 and session.frame_count("kinect_depth") == n
+    colour = next(session.frames("kinect"))
+    assert colour.shape == (720, 1280, 3)
+    assert abs(int(colour[..., 0].mean()) - 200) < 4 and abs(int(colour[..., 2].mean()) - 30) < 4  # BGRA -> BGR, not RGB
+    depth = next(session.frames("kinect_depth"))
+    np.testing.assert_array_equal(depth, device.depth(0, (720, 1280)))
+    ts = session.timestamps("kinect")
+    assert np.all(ts.device_valid) and ts.device_time_ns[0] == (device.device_offset_us + round(NS / 30 / 1000 * (1 - 300e-6))) * 1000
+    assert (tmp_path / "k" / "devices" / "kinect.factory_calibration.json").is_file()
+    meta = json.loads((tmp_path / "k" / "session.json").read_text())
+    assert meta["streams"][0]["clock"]["pairs"] == n
+
+
+def test_missing_kinect_is_an_error_before_anything_is_written(tmp_path: Path) -> None:
+    source = KinectSource("kinect", 0, 30, resolution="720P", sdk=make_pyk4a([]))
+    with pytest.raises(SourceError, match="no Azure Kinect"):
+        Recorder(tmp_path / "none", [source], kinect_rig(), load_procedure(), quick(), guide=False).run()
+    assert not (tmp_path / "none").exists()
+
+
+def test_missing_webcam_at_start_closes_the_others_and_writes_nothing(tmp_path: Path) -> None:
+    kinect = KinectSource("kinect", 0, 30, resolution="720P", sdk=make_pyk4a([KinectDevice()]))
+    cv = make_cv2({0: WebcamDevice()})
+    sources = [kinect, WebcamSource("left", 0, 96, 64, cv=cv), WebcamSource("right", 1, 96, 64, cv=cv)]
+    with pytest.raises(SourceError, match=r"webcam 1 \(right\) could not be opened"):
+        Recorder(tmp_path / "none", sources, kinect_rig(), load_procedure(), quick(), guide=False).run()
+    assert not (tmp_path / "none").exists()
+    assert kinect._k4a is None  # the Kinect that did open was released
+
+
+def test_webcam_settings_and_size_check() -> None:
+    cv = make_cv2({0: WebcamDevice()})
+    cam = WebcamSource("left", 0, 1024, 576, exposure=100, focus=10, cv=cv)
+    specs = cam.open()
+    assert specs[0].width == 1024 and specs[0].height == 576
+    assert cam.settings_applied["manual exposure"] and cam.settings_applied["fourcc MJPG"]
+    assert not cam.settings_applied["focus"]  # this camera has no focus control: reported, not fatal
+    frames = cam.read(0.5)
+    assert frames[0].image.shape == (576, 1024, 3) and frames[0].device_time_ns is None
+    cam.close()
+    with pytest.raises(SourceError, match="gives 640x480, the rig calibration needs 1920x1080"):
+        WebcamSource("left", 0, 1920, 1080, cv=cv).open()
+
+
+def test_unplugged_webcam_is_reported_and_the_others_go_on(tmp_path: Path) -> None:
+    cv = make_cv2({0: WebcamDevice(), 1: WebcamDevice(unplug_after=15)})
+    sources = [
+        KinectSource("kinect", 0, 30, resolution="720P", sdk=make_pyk4a([KinectDevice()])),
+        WebcamSource("left", 0, 96, 64, cv=cv),
+        WebcamSource("right", 1, 96, 64, cv=cv),
+    ]
+    Recorder(tmp_path / "u", sources, kinect_rig(), load_procedure(), quick(duration_s=2.0), guide=False).run()
+    session = open_session(tmp_path / "u")
+    assert session.complete
+    assert session.frame_count("right") == 15
+    assert session.frame_count("left") > 45 and session.frame_count("kinect") > 45
+    meta = json.loads((tmp_path / "u" / "session.json").read_text())
+    assert [f["stream"] for f in meta["failed_streams"]] == ["right"]
+    last_right = session.timestamps("right").host_time_ns[-1]
+    assert session.timestamps("left").host_time_ns[-1] - last_right > 1.0 * NS  # the gap: right ends, left goes on
+    faults = [e for e in events(tmp_path / "u") if e["kind"] == "fault"]
+    assert faults and faults[0]["source"] == "right" and "stopped delivering" in faults[0]["text"]
+    info = subprocess.run([*ASMCHECK, "info", str(tmp_path / "u")], capture_output=True, text=True, timeout=60)
+    assert info.returncode == 0 and "FAILED: webcam 1 (right) stopped delivering frames" in info.stdout
+
+
+def test_stalled_webcam_is_reported_then_cleared(tmp_path: Path) -> None:
+    cv = make_cv2({0: WebcamDevice(stall_after=10, stall_s=1.6)})
+    Recorder(tmp_path / "s", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), load_procedure(), quick(duration_s=3.0), guide=False).run()
+    kinds = [(e["kind"], e.get("source")) for e in events(tmp_path / "s")]
+    assert ("fault", "left") in kinds and ("fault_cleared", "left") in kinds
+    meta = json.loads((tmp_path / "s" / "session.json").read_text())
+    left = meta["streams"][0]
+    assert left["gaps"] >= 1 and left["frames_missed"] >= 40  # 1.6 s without frames at 30 fps
+
+
+def test_slow_writer_drops_frames_of_its_stream_only(tmp_path: Path, monkeypatch) -> None:
+    real_write = SessionWriter.write
+
+    def slow_write(self, stream, image, host_time_ns, device_time_ns=None):
+        if stream == "left":
+            time.sleep(0.1)  # a disk that takes 100 ms per frame of this stream
+        return real_write(self, stream, image, host_time_ns, device_time_ns)
+
+    monkeypatch.setattr(SessionWriter, "write", slow_write)
+    cv = make_cv2({0: WebcamDevice(), 1: WebcamDevice()})
+    sources = [WebcamSource("left", 0, 96, 64, cv=cv), WebcamSource("right", 1, 96, 64, cv=cv)]
+    Recorder(tmp_path / "d", sources, small_rig(), load_procedure(), quick(duration_s=2.0, queue_s=0.2), guide=False).run()
+    meta = json.loads((tmp_path / "d" / "session.json").read_text())
+    by = {s["name"]: s for s in meta["streams"]}
+    assert by["left"]["frames_dropped"] > 20 and by["left"]["queue_high_water"] == by["left"]["queue_size"]
+    assert by["right"]["frames_dropped"] == 0 and by["right"]["frames_written"] >= 55
+    assert open_session(tmp_path / "d").complete
+
+
+def test_low_disk_refuses_to_start(tmp_path: Path) -> None:
+    cv = make_cv2({0: WebcamDevice()})
+    rec = Recorder(tmp_path / "n", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), load_procedure(), quick(min_free_mb=500), guide=False,
+                   disk_usage=lambda p: Usage(10**9, 10**9 - 100 * 10**6, 100 * 10**6))  # fmt: skip
+    with pytest.raises(RecorderError, match="only 100 MB free"):
+        rec.run()
+    assert not (tmp_path / "n").exists()
+
+
+def test_disk_filling_up_stops_cleanly(tmp_path: Path) -> None:
+    t0 = time.monotonic()
+
+    def filling(path):
+        free = 2000 * 10**6 if time.monotonic() - t0 < 1.0 else 300 * 10**6
+        return Usage(10**10, 10**10 - free, free)
+
+    cv = make_cv2({0: WebcamDevice()})
+    Recorder(tmp_path / "f", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), load_procedure(), quick(min_free_mb=500, duration_s=10), guide=False,
+             disk_usage=filling).run()  # fmt: skip
+    session = open_session(tmp_path / "f")
+    assert session.status == "aborted" and not session.complete
+    meta = json.loads((tmp_path / "f" / "session.json").read_text())
+    assert meta["stop_reason"] == "disk low"
+    assert 20 <= session.frame_count("left") <= 75  # about 1 s of frames, all readable
+    assert len(list(session.frames("left"))) == session.frame_count("left")
+    assert any(e["kind"] == "fault" and "disk almost full" in e["text"] for e in events(tmp_path / "f"))
+    info = subprocess.run([*ASMCHECK, "info", str(tmp_path / "f")], capture_output=True, text=True, timeout=60)
+    assert info.returncode == 1
+
+
+def test_keys_drive_the_prompts(tmp_path: Path) -> None:
+    cv = make_cv2({0: WebcamDevice()})
+    proc = load_procedure()
+    rec = Recorder(tmp_path / "g", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), proc, quick(), guide=True)
+
+    def operator() -> None:
+        for _ in range(2 * len(proc.actions)):
+            time.sleep(0.15)
+            rec.commands.put("next")
+
+    threading.Thread(target=operator, daemon=True).start()
+    rec.run()
+    prompts = [e["text"] for e in events(tmp_path / "g") if e["kind"] == "prompt"]
+    assert prompts[0] == proc.actions[0].prompt and prompts[1] == RECORDING_INITIATED and prompts[-1] == ASSEMBLY_COMPLETE
+    assert len(prompts) == 2 * len(proc.actions) + 1
+    assert json.loads((tmp_path / "g" / "session.json").read_text())["stop_reason"] == "assembly complete"
+
+
+def test_build_sources_maps_devices_onto_the_rig() -> None:
+    rig = kinect_rig()
+    sources, _ = build_sources("kinect,webcam:2,webcam:0", rig)
+    assert [type(s).__name__ for s in sources] == ["KinectSource", "WebcamSource", "WebcamSource"]
+    assert [s.name for s in sources] == ["kinect", "left", "right"] and sources[1].index == 2
+    sources, _ = build_sources("webcam:0=right", rig)
+    assert sources[0].name == "right"
+    with pytest.raises(SourceError, match="expected sim, replay:PATH"):
+        build_sources("gopro", rig)
+    with pytest.raises(SourceError, match="not a Kinect colour resolution"):
+        build_sources("kinect", small_rig())
+
+
+# --- signals and crashes ------------------------------------------------------------------------
+
+
+def _start_recording(out: Path, *extra: str) -> subprocess.Popen:
+    cmd = [*ASMCHECK, "record", str(out), "--source", "sim", "--no-guidance", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def _wait_for_frames(out: Path, proc: subprocess.Popen, rows: int, timeout_s: float = 90.0) -> None:
+    ts = out / "streams" / "left.ts.csv"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if ts.exists() and ts.read_text().count("\n") > rows:
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"recorder exited early: {proc.communicate()[1]}")
+        time.sleep(0.1)
+    raise AssertionError("the recorder did not get going")
+
+
+def test_sigterm_finalises_the_session(tmp_path: Path) -> None:
+    out = tmp_path / "term"
+    proc = _start_recording(out)
+    try:
+        _wait_for_frames(out, proc, 45)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    session = open_session(out)
+    assert session.complete
+    assert json.loads((out / "session.json").read_text())["stop_reason"] == "SIGTERM"
+    assert not list((out / "streams").glob("*.part"))
+
+
+def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
+    out = tmp_path / "kill"
+    proc = _start_recording(out)
+    try:
+        _wait_for_frames(out, proc, 70)
+        time.sleep(0.4)  # mid-segment
+        killed_ns = time.monotonic_ns()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    session = open_session(out)
+    assert not session.complete and session.status == "recording"
+    for name in session.streams:
+        ts = session.timestamps(name)
+        assert killed_ns - ts.host_time_ns[-1] <= 1.0 * NS, (name, (killed_ns - ts.host_time_ns[-1]) / NS)
+        assert len(list(session.frames(name))) == len(ts)
+
+
+def test_record_refuses_an_existing_session(tmp_path: Path) -> None:
+    out = write_session(tmp_path / "exists", n_frames=3)
+    before = (out / "session.json").read_bytes()
+    r = subprocess.run([*ASMCHECK, "record", str(out), "--no-guidance", "--duration", "1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "already exists and is not empty" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert (out / "session.json").read_bytes() == before
+
+
+def test_options_are_checked() -> None:
+    with pytest.raises(RecorderError, match="--duration"):
+        RecordOptions(duration_s=-1)
+    assert dataclasses.replace(quick(), queue_s=1.0).queue_s == 1.0

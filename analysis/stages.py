@@ -66,38 +66,63 @@ def sequence_lookup(cons_by_cell: dict[int, np.ma.MaskedArray] | np.ma.MaskedArr
     return at
 
 
+@dataclass
+class StageFilter:
+    """The stability filter and sliding rule, one consensus at a time (offline and live share it).
+
+    Only a consensus different from the active stage counts; in group mode a cell knows only
+    k - 1 and k + 1. After ``n_stable`` consecutive frame sets of the same such consensus the active
+    stage becomes it.
+    """
+
+    n_stable: int
+    mode: str
+    state: int = 1
+    _run_stage: int | None = None
+    _run: int = 0
+
+    def step(self, c: int | None) -> tuple[int, int, int] | None:
+        """Feed the consensus of one frame set (``None``: none); on a confirmed transition return
+        ``(from, to, run_length)``."""
+        if c is None or c == self.state or (self.mode == "group" and abs(c - self.state) != 1):
+            self._run_stage, self._run = None, 0
+            return None
+        self._run = self._run + 1 if c == self._run_stage else 1
+        self._run_stage = c
+        if self._run < self.n_stable:
+            return None
+        out = (self.state, c, self._run)
+        self.state, self._run_stage, self._run = c, None, 0
+        return out
+
+
 def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_stable: int, mode: str) -> StageTimeline:
-    """Apply the stability filter and the sliding rule.
+    """Apply the stability filter and the sliding rule (:class:`StageFilter`) over ``T`` frame sets.
 
     ``consensus_at(k, t)`` is the consensus of the model for active stage ``k`` at frame set ``t``
     (``None``: no consensus; the same model for every ``k`` in single mode), asked for in time
-    order, so a caller can compute it lazily: only the active cell's model runs. Only a consensus different from the active
-    stage counts; in group mode a cell knows only k - 1 and k + 1. A transition is *confirmed* at
-    the ``n_stable``-th frame set of the run (``confirmed_index``: what a live view can know) and
-    dated from the run's first frame set (``set_index``: the active timeline changes there).
+    order, so a caller can compute it lazily: only the active cell's model runs. A transition is
+    *confirmed* at the ``n_stable``-th frame set of the run (``confirmed_index``: what a live view
+    can know) and dated from the run's first frame set (``set_index``: the active timeline changes there).
     """
     active = np.empty(T, np.int64)
     used = np.empty(T, np.int64)
     cons = np.ma.masked_all(T, dtype=np.int64)
-    state, run_stage, run = 1, None, 0
+    filt = StageFilter(n_stable, mode)
     transitions = []
     for t in range(T):  # a state machine: each frame set depends on the state the last one left
-        used[t] = state
-        c = consensus_at(state, t)
+        used[t] = filt.state
+        c = consensus_at(filt.state, t)
         if c is not None:
             cons[t] = c
-        if c is None or c == state or (mode == "group" and abs(c - state) != 1):
-            run_stage, run = None, 0
-        else:
-            run = run + 1 if c == run_stage else 1
-            run_stage = c
-            if run >= n_stable:
-                onset = t - run + 1
-                kind = "forward" if c > state else "backward (rework)"
-                transitions.append({"set_index": onset, "confirmed_index": t, "from": state, "to": c, "kind": kind})
-                active[onset:t] = c  # offline, the new stage is dated from the first frame set of its stable run
-                state, run_stage, run = c, None, 0
-        active[t] = state
+        step = filt.step(c)
+        if step is not None:
+            before, after, run = step
+            onset = t - run + 1
+            kind = "forward" if after > before else "backward (rework)"
+            transitions.append({"set_index": onset, "confirmed_index": t, "from": before, "to": after, "kind": kind})
+            active[onset:t] = after  # offline, the new stage is dated from the first frame set of its stable run
+        active[t] = filt.state
     return StageTimeline(active, used, cons, transitions)
 
 

@@ -18,6 +18,21 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 os.environ.setdefault("YOLO_OFFLINE", "1")
 
 
+def _have_hand_model() -> bool:
+    from analysis.hand_model import resolve
+    from recorder.errors import AsmcheckError
+
+    try:
+        resolve()
+    except AsmcheckError:
+        return False
+    return True
+
+
+HAVE_HAND_MODEL = _have_hand_model()
+needs_hand_model = pytest.mark.skipif(not HAVE_HAND_MODEL, reason="MediaPipe hand model not provisioned (run `make setup`)")
+
+
 def small_rig(width: int = 96, height: int = 64) -> Rig:
     """A three-camera rig with tiny images, for fast session tests."""
     f = 0.55 * width

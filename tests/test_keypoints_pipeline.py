@@ -8,19 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, SHARED_DATA
+from conftest import REPO, SHARED_DATA, needs_hand_model
 
-from analysis.hand_model import resolve
 from analysis.keypoints3d import read_keypoints3d
 from analysis.pipeline import run_pipeline, step_names
-from recorder.errors import AsmcheckError
 
-try:
-    resolve()
-    HAVE_MODEL = True
-except AsmcheckError:
-    HAVE_MODEL = False
-needs_model = pytest.mark.skipif(not HAVE_MODEL, reason="MediaPipe hand model not provisioned (run `make setup`)")
+needs_model = needs_hand_model
 CLIP = SHARED_DATA / "hands" / "stereo_clip"
 
 

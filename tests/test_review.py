@@ -10,20 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import REPO, needs_hand_model
 
-from analysis.hand_model import resolve
 from analysis.keypoints3d import read_keypoints3d
 from analysis.stages import read_stages
 from recorder.errors import AsmcheckError, SessionError
 
-try:
-    resolve()
-    HAVE_MODEL = True
-except AsmcheckError:
-    HAVE_MODEL = False
-
-pytestmark = pytest.mark.skipif(not HAVE_MODEL, reason="MediaPipe hand model not provisioned (run `make setup`)")
+pytestmark = needs_hand_model
 
 
 @pytest.fixture(scope="module")

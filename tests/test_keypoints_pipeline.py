@@ -12,6 +12,7 @@ from conftest import REPO, SHARED_DATA, needs_hand_model
 
 from analysis.keypoints3d import read_keypoints3d
 from analysis.pipeline import run_pipeline, step_names
+from recorder.errors import AsmcheckError
 
 needs_model = needs_hand_model
 CLIP = SHARED_DATA / "hands" / "stereo_clip"

@@ -888,6 +888,18 @@ def bench_similarity(
         typer.echo(line)
 
 
+@bench_app.command("record")
+def bench_record(
+    duration: Annotated[float, typer.Option(help="Seconds recorded per variant.")] = 60.0,
+    workdir: Annotated[Path | None, typer.Option(help="Where to record (default: the system temp folder); the disk under test.", show_default=False)] = None,
+) -> None:
+    """Recording at full size (1920x1080 colour + depth, 2 x 1024x576, 30 fps): drops, queue high-water and CPU per variant."""
+    from recorder.bench import record_benchmark, record_lines
+
+    for line in record_lines(record_benchmark(duration, progress=typer.echo, workdir=workdir)):
+        typer.echo(line)
+
+
 @bench_app.command("review")
 def bench_review(
     session: Annotated[

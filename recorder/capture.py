@@ -15,6 +15,7 @@ streams go on; a source missing at start is an error before anything is written.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 import shutil
@@ -73,6 +74,11 @@ class RecordOptions:
         Free text naming the station, stored in ``session.json``.
     mode
         ``"assembly"`` or ``"calibration"``.
+    every
+        Stream name -> n: write only every n-th frame of that stream (e.g. ``{"kinect_depth": 2}``
+        records depth at half rate where a machine cannot encode it at full rate).
+    colour_quality
+        MJPEG quantiser of colour streams (2 best .. 31 smallest and fastest).
     """
 
     duration_s: float | None = None
@@ -86,8 +92,12 @@ class RecordOptions:
     stop_when_complete: bool = True
     station: str = ""
     mode: str = "assembly"
+    every: Mapping[str, int] = field(default_factory=dict)
+    colour_quality: int = 3
 
     def __post_init__(self) -> None:
+        if any(int(n) < 1 for n in self.every.values()):
+            raise RecorderError(None, f"every: expected positive frame steps, got {dict(self.every)}")
         if self.duration_s is not None and self.duration_s <= 0:
             raise RecorderError(None, f"--duration {self.duration_s:g}: expected a positive number of seconds")
         for name in ("segment_s", "queue_s", "read_timeout_s", "stall_s", "disk_check_s", "tap_fps"):
@@ -127,6 +137,7 @@ class StreamStats:
     queue_dropped: int = 0
     last_host_ns: int | None = None
     failed: str | None = None
+    seen: int = 0
     gap_events: int = 0
 
 
@@ -228,6 +239,7 @@ class Recorder:
         self._stalled: set[str] = set()
         self._fatal: str | None = None
         self._lock = threading.Lock()
+        self._every = {k: int(v) for k, v in options.every.items()}
 
     # --- events ---------------------------------------------------------------------------
 
@@ -283,12 +295,17 @@ class Recorder:
                         raise SourceError(
                             None, f"source {source.name}: stream {spec.name} is {spec.width}x{spec.height}, the rig's {cam.name} is {cam.width}x{cam.height}"
                         )
-                specs.extend(got)
+                specs.extend(self._as_recorded(spec) for spec in got)
         except BaseException:
             for source in opened:
                 source.close()
             raise
         return specs
+
+    def _as_recorded(self, spec: StreamSpec) -> StreamSpec:
+        step = int(self.options.every.get(spec.name, 1))
+        quality = self.options.colour_quality if spec.kind == "colour" and spec.codec == "mjpeg" else spec.quality
+        return dataclasses.replace(spec, fps=spec.fps / step, quality=quality)
 
     # --- threads --------------------------------------------------------------------------
 
@@ -331,6 +348,10 @@ class Recorder:
             mapped = aligner.add(frames[0].device_time_ns, arrival)
         for frame in frames:
             stats = self._stats[frame.stream]
+            stats.seen += 1
+            step = self._every.get(frame.stream, 1)
+            if step > 1 and (stats.seen - 1) % step:
+                continue
             host = frame.arrival_ns
             if aligner is not None and frame.device_time_ns is not None and aligner.fit is not None:
                 host = mapped if frame is frames[0] else min(int(aligner.fit.to_host(frame.device_time_ns)), frame.arrival_ns)
@@ -338,7 +359,7 @@ class Recorder:
                 host = stats.last_host_ns + 1
             stats.last_host_ns = host
             missed = stats.monitor.observe(frame.device_time_ns if frame.device_time_ns is not None else host)
-            if missed and stats.gap_events < 100:
+            if (missed >= 2 or (missed and stats.monitor.device_clock)) and stats.gap_events < 100:
                 stats.gap_events += 1
                 self.event("gap", host_time_ns=host, stream=frame.stream, missed=missed)
             writer = self._writers[frame.stream]
@@ -404,7 +425,8 @@ class Recorder:
                     self._aligners[source.name] = ClockAligner()
                 self._source_alive[source.name] = True
             for spec in specs:
-                self._stats[spec.name] = StreamStats(spec, IntervalMonitor(spec.period_ns))
+                device = next(s for s in self.sources if s.name == spec.camera).has_device_clock
+                self._stats[spec.name] = StreamStats(spec, IntervalMonitor(spec.period_ns, device_clock=device))
                 w = _Writer(session, spec.name, max(2, round(self.options.queue_s * spec.fps)), self._writer_error)
                 self._writers[spec.name] = w
                 w.start()

@@ -141,37 +141,57 @@ class ClockAligner:
 class IntervalMonitor:
     """Watch one stream's frame intervals live: frames missed by the source and late frames.
 
-    A gap of ``g`` nominal periods means ``round(g) - 1`` frames were missed (the camera captured
-    them, nobody received them); an interval between ``late_factor`` and 1.5 periods is a late
-    frame. Device timestamps are used where a stream has them (they do not carry the host's
-    scheduling jitter).
+    With device timestamps (``device_clock``) the intervals are exact: a gap of ``g`` nominal
+    periods means ``round(g) - 1`` frames were missed. Host arrival times carry scheduling and
+    driver jitter, and a driver that was read late hands over its buffered frames in a burst, so
+    there a frame counts as missed only while the stream is behind its nominal rate:
+    ``missed = periods elapsed + 1 - frames received`` (never negative; a gap is an interval of
+    three periods or more). Either way an interval of
+    more than ``late_factor`` periods (and, with host times, less than a real gap) is a late frame.
 
     Attributes
     ----------
     period_ns
         Nominal frame period.
+    device_clock
+        Whether the observed times are device timestamps.
     """
 
     period_ns: int
+    device_clock: bool = False
     late_factor: float = 1.25
     missed: int = 0
     late: int = 0
     gaps: int = 0
+    received: int = 0
+    _first: int | None = None
     _last: int | None = None
 
     def observe(self, time_ns: int) -> int:
-        """Record one frame's time; return the number of frames missed just before it."""
-        missed = 0
-        if self._last is not None:
-            ratio = (time_ns - self._last) / self.period_ns
+        """Record one frame's time; return how many more frames now count as missed."""
+        time_ns = int(time_ns)
+        before = self.missed
+        self.received += 1
+        if self._last is None:
+            self._first = self._last = time_ns
+            return 0
+        ratio = (time_ns - self._last) / self.period_ns
+        self._last = time_ns
+        if self.device_clock:
             if ratio >= 1.5:
-                missed = round(ratio) - 1
-                self.missed += missed
+                self.missed += round(ratio) - 1
                 self.gaps += 1
             elif ratio >= self.late_factor:
                 self.late += 1
-        self._last = int(time_ns)
-        return missed
+            return self.missed - before
+        assert self._first is not None
+        behind = max(0, round((time_ns - self._first) / self.period_ns) + 1 - self.received)
+        if ratio >= self.late_factor:
+            self.late += 1
+        if ratio >= 3.0:
+            self.gaps += 1
+        self.missed = behind  # a burst of buffered frames after a late read brings it back down
+        return max(0, self.missed - before)
 
 
 __all__ = ["ClockAligner", "ClockFit", "IntervalMonitor", "fit_lower_envelope"]

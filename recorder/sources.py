@@ -462,7 +462,9 @@ class ReplaySource(Source):
     def open(self) -> tuple[StreamSpec, ...]:
         counts = {n: self.session.frame_count(n) for n in self.streams}
         self._n = min([self._n, *counts.values()])
-        if self._preload:
+        if self._preloaded is not None:
+            pass  # opened before: the frames are already in memory
+        elif self._preload:
             self._preloaded = {n: list(self.session.frames(n, 0, self._n)) for n in self.streams}
         else:
             self._iters = {n: self.session.frames(n) for n in self.streams}

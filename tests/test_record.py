@@ -71,11 +71,19 @@ def test_clock_aligner_follows_a_drifting_device_clock() -> None:
 
 
 def test_interval_monitor_counts_missed_and_late() -> None:
-    mon = IntervalMonitor(period_ns=33_333_333)
+    mon = IntervalMonitor(period_ns=33_333_333, device_clock=True)
     times = [0, 33, 67, 100, 167, 200, 245, 367]  # ms: one missed (100->167), a late one (200->245), three missed (245->367)
     missed = [mon.observe(t * 1_000_000) for t in times]
     assert missed == [0, 0, 0, 0, 1, 0, 0, 3]
     assert (mon.missed, mon.late, mon.gaps) == (4, 1, 2)
+    # host arrival times: a frame read 40 ms late and the buffered next one right after is not a loss
+    host = IntervalMonitor(period_ns=33_333_333)
+    for t in [0, 33, 67, 140, 141, 167, 200, 233]:
+        host.observe(t * 1_000_000)
+    assert (host.missed, host.late) == (0, 1)
+    for t in [400, 433]:  # 233 -> 400: four frames never came
+        host.observe(t * 1_000_000)
+    assert host.missed == 4
 
 
 # --- guidance ---------------------------------------------------------------------------------

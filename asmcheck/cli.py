@@ -168,14 +168,20 @@ def record(
     pattern: Annotated[str, typer.Option(help="With --calibration: inner corners of the board, COLSxROWS.")] = "9x6",
     board_views: Annotated[int | None, typer.Option(help="With --calibration: views that must see the board (default: all).", show_default=False)] = None,
     fps: Annotated[float, typer.Option(help="Frame rate of the devices.")] = 30.0,
-    scale: Annotated[float, typer.Option(help="--source sim: image scale (1 = full size; the default keeps up in real time here).")] = 0.25,
-    seed: Annotated[int, typer.Option(help="--source sim: scene and noise randomness.")] = 0,
-    operator: Annotated[int, typer.Option(help="--source sim: simulated operator.")] = 0,
-    deviation: Annotated[str, typer.Option(help="--source sim: none | skip-stage | swap-order | wrong-motion | incomplete | rework")] = "none",
+    scale: Annotated[
+        float | None, typer.Option(help="--source sim: image scale, 1 = full size (default 0.25: about 26 of 30 fps rendered live here).", show_default=False)
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="--source sim: scene and noise randomness (default 0).", show_default=False)] = None,
+    operator: Annotated[int | None, typer.Option(help="--source sim: simulated operator (default 0).", show_default=False)] = None,
+    deviation: Annotated[
+        str | None, typer.Option(help="--source sim: none (default) | skip-stage | swap-order | wrong-motion | incomplete | rework", show_default=False)
+    ] = None,
     loop: Annotated[bool, typer.Option(help="--source sim or replay: start again at the end (for long runs).")] = False,
     station: Annotated[str, typer.Option(help="Free text naming the station, stored in session.json.")] = "",
     min_free_mb: Annotated[float, typer.Option(help="Stop cleanly when free disk space falls below this (MB).")] = 500.0,
     queue_s: Annotated[float, typer.Option(help="Writer queue per stream, seconds of frames (a slow disk drops frames beyond it).")] = 0.5,
+    depth_every: Annotated[int, typer.Option(help="Write every n-th depth frame (2: depth at 15 fps, what this 2-core machine sustains at full size).")] = 1,
+    mjpeg_quality: Annotated[int, typer.Option(help="MJPEG quantiser of the colour streams (2 best .. 31 smallest).", min=2, max=31)] = 3,
     procedure: ProcedureOpt = None,
     rig: RigOpt = None,
 ) -> None:
@@ -195,10 +201,18 @@ def record(
     from recorder.sources import build_sources
 
     ensure_new_session_dir(session)
+    sim_set = [name for name, value in (("--scale", scale), ("--seed", seed), ("--operator", operator), ("--deviation", deviation)) if value is not None]
+    if sim_set and source != "sim":
+        raise AsmcheckError(None, f"{', '.join(sim_set)}: only for --source sim")
+    if stage_models is not None and not live:
+        raise AsmcheckError(stage_models, "--stage-models needs --live")
+    if loop and not (source == "sim" or source.startswith("replay:")):
+        raise AsmcheckError(None, "--loop: only for --source sim or replay:SESSION")
     proc = load_procedure(procedure)
     the_rig = default_rig() if rig is None else load_rig(rig)
-    sim_options = SimOptions(seed=seed, scale=scale, operator=operator, deviation=deviation, fps=fps)
+    sim_options = SimOptions(seed=seed or 0, scale=0.25 if scale is None else scale, operator=operator or 0, deviation=deviation or "none", fps=fps)
     sources, rec_rig = build_sources(source, the_rig, fps=fps, sim_options=sim_options, procedure=proc, loop=loop)
+    depth_streams = {f"{cam.name}_depth": depth_every for cam in rec_rig if cam.kind == "rgbd" and depth_every > 1}
     options = RecordOptions(
         duration_s=duration,
         min_free_mb=min_free_mb,
@@ -206,6 +220,8 @@ def record(
         station=station,
         mode="calibration" if calibration else "assembly",
         stop_when_complete=not calibration,
+        every=depth_streams,
+        colour_quality=mjpeg_quality,
     )
     observers: list = []
     viewer = None

@@ -40,6 +40,7 @@ class Variant:
 DEFAULT_VARIANTS = (
     Variant("full size, all 30 fps (MJPEG q3 + FFV1 depth)"),
     Variant("depth at 15 fps", every={"kinect_depth": 2}),
+    Variant("depth at 15 fps, MJPEG q5", every={"kinect_depth": 2}, colour_quality=5),
     Variant("depth at 10 fps, MJPEG q5", every={"kinect_depth": 3}, colour_quality=5),
 )
 

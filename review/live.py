@@ -29,7 +29,7 @@ from recorder.guidance import Trigger
 from recorder.rig import Rig
 from review import layout
 from review.log import log_procedure, log_rig, log_world
-from review.viewer import LOOPBACK, _wait_listening, free_port, has_display, rerun_binary, viewer_env
+from review.viewer import LOOPBACK, free_port, has_display, rerun_binary, viewer_env, wait_listening
 
 logger = logging.getLogger(__name__)
 
@@ -88,7 +88,7 @@ def start_viewer(bind: str = LOOPBACK, port: int = DEFAULT_PORT, web: bool | Non
     log = tempfile.TemporaryFile()  # noqa: SIM115 - closed by LiveViewer.stop
     process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=viewer_env())
     try:
-        _wait_listening(host, port, process, timeout_s)
+        wait_listening(host, port, process, timeout_s)
     except AsmcheckError:
         process.kill()
         process.wait()

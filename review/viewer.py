@@ -116,7 +116,7 @@ class Server:
         self.log.close()
 
 
-def _wait_listening(host: str, port: int, process: subprocess.Popen, timeout_s: float) -> None:
+def wait_listening(host: str, port: int, process: subprocess.Popen, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
@@ -143,8 +143,8 @@ def serve(path: Path, bind: str = LOOPBACK, grpc_port: int = 0, web_port: int = 
     process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=viewer_env())
     host = LOOPBACK if bind in ("0.0.0.0", LOOPBACK) else bind
     try:
-        _wait_listening(host, grpc_port, process, timeout_s)
-        _wait_listening(host, web_port, process, timeout_s)
+        wait_listening(host, grpc_port, process, timeout_s)
+        wait_listening(host, web_port, process, timeout_s)
     except AsmcheckError as exc:
         process.kill()
         process.wait()

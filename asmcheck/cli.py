@@ -187,9 +187,11 @@ def record(
 ) -> None:
     """Record a session at the station: synchronised streams to disk, operator prompts, optional live view.
 
-    Start: the command starts recording at once. Stop: Ctrl-C, SIGTERM, `q` + Enter, --duration, or
-    "Assembly complete". With guidance and without --live, Enter moves the prompts on. Every way of
-    stopping finalises the session; `asmcheck info SESSION` then shows its frame and drop counts.
+    Start: with guidance at a terminal the cameras open first (a missing one is an error before
+    anything is written) and Enter starts the recording; otherwise it starts at once. Stop: Ctrl-C,
+    SIGTERM, q + Enter, --duration, or "Assembly complete". With guidance and without --live, Enter
+    moves the prompts on. Every way of stopping finalises the session; `asmcheck info SESSION`
+    then shows its frame, drop and miss counts.
     """
     import signal
 
@@ -201,6 +203,7 @@ def record(
     from recorder.sources import build_sources
 
     ensure_new_session_dir(session)
+    guided = not no_guidance and not calibration
     sim_set = [name for name, value in (("--scale", scale), ("--seed", seed), ("--operator", operator), ("--deviation", deviation)) if value is not None]
     if sim_set and source != "sim":
         raise AsmcheckError(None, f"{', '.join(sim_set)}: only for --source sim")
@@ -222,6 +225,7 @@ def record(
         stop_when_complete=not calibration,
         every=depth_streams,
         colour_quality=mjpeg_quality,
+        wait_for_start=guided and sys.stdin is not None and sys.stdin.isatty(),
     )
     observers: list = []
     viewer = None
@@ -235,6 +239,8 @@ def record(
             typer.secho(f"asmcheck: {record['text']}", err=True, fg="yellow")
         elif kind == "start":
             typer.echo("recording: " + "; ".join(record["sources"]))
+        elif kind == "ready":
+            typer.secho(record["text"], bold=True)
         elif kind == "calibration_capture":
             typer.echo(f"calibration capture {record['index']}: {', '.join(record['views'])}")
 
@@ -263,19 +269,22 @@ def record(
         if viewer.web_url:
             typer.echo(f"live view: open {viewer.web_url}")
         observers.append(LiveView(rec_rig, proc, url=viewer.url))
-    recorder = Recorder(session, sources, rec_rig, proc, options, guide=not no_guidance and not calibration, observers=observers, on_event=on_event)
+    recorder = Recorder(session, sources, rec_rig, proc, options, guide=guided, observers=observers, on_event=on_event)
     recorder_ref.append(recorder)
     signal.signal(signal.SIGTERM, lambda *_: recorder.stop("SIGTERM"))
     signal.signal(signal.SIGINT, lambda *_: recorder.stop("Ctrl-C"))
-    if not no_guidance and not calibration:
+    if guided:
         if sys.stdin is not None and sys.stdin.isatty():
             typer.echo("Enter: next prompt   q + Enter: stop   Ctrl-C: stop" if not live else "q + Enter: stop   Ctrl-C: stop")
         TerminalKeys(recorder, sys.stdin).start()
     try:
-        recorder.run()
+        written = recorder.run()
     finally:
         if viewer is not None and viewer.process is not None and viewer.web_url:
             viewer.stop()  # a headless web server started for this session ends with it; a native window stays open
+    if written is None:
+        typer.echo("stopped before the start: nothing was recorded")
+        return
     info_session = open_session(session)
     typer.echo("\n".join(session_summary(info_session)))
     if calibration:

@@ -70,6 +70,9 @@ class RecordOptions:
         How often observers (live view, live analysis, calibration capture) get the newest frame set.
     stop_when_complete
         With guidance, stop 1 s after "Assembly complete".
+    wait_for_start
+        Open the devices, then wait for the operator's start key (``"next"`` on
+        :attr:`Recorder.commands`) before the session is created; a stop before it writes nothing.
     station
         Free text naming the station, stored in ``session.json``.
     mode
@@ -90,6 +93,7 @@ class RecordOptions:
     disk_check_s: float = 1.0
     tap_fps: float = 5.0
     stop_when_complete: bool = True
+    wait_for_start: bool = False
     station: str = ""
     mode: str = "assembly"
     every: Mapping[str, int] = field(default_factory=dict)
@@ -401,16 +405,36 @@ class Recorder:
                 self._stalled.add(source.name)
                 self.event("fault", host_time_ns=now, source=source.name, text=f"{source.name} has delivered nothing for {(now - last) / NS:.1f} s")
 
-    def run(self) -> Path:
-        """Record until the duration, a stop (key, signal, assembly complete) or a fault; return the session path."""
+    def _wait_for_start(self) -> bool:
+        if self.on_event is not None:
+            self.on_event({"host_time_ns": time.monotonic_ns(), "kind": "ready", "text": "Cameras ready. Press Enter to start recording (q + Enter: quit)."})
+        while not self.stop_event.is_set():
+            try:
+                command = self.commands.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if command == "next":
+                return True
+            if command == "stop":
+                self.stop("stopped before the start")
+        return False
+
+    def run(self) -> Path | None:
+        """Record until the duration, a stop (key, signal, assembly complete) or a fault; return the
+        session path (``None``: stopped before the start key, nothing written)."""
         ensure_new_session_dir(self.path)
         specs = self._open_sources()
         try:
             self._check_disk(specs)
+            started = self._wait_for_start() if self.options.wait_for_start else True
         except BaseException:
             for source in self.sources:
                 source.close()
             raise
+        if not started:
+            for source in self.sources:
+                source.close()
+            return None
         session = SessionWriter.create(
             self.path, self.rig, self.procedure, specs, station=self.options.station, segment_s=self.options.segment_s, mode=self.options.mode
         )

@@ -50,22 +50,27 @@ class ClockFit:
         return d + np.rint(self.offset_ns + self.drift * (d - self.device0_ns).astype(np.float64)).astype(np.int64)
 
 
-def fit_lower_envelope(bin_device_ns: np.ndarray, bin_min_ns: np.ndarray) -> ClockFit:
-    """Least-squares line through per-bin minima of ``arrival - device``.
+def fit_lower_envelope(bin_device_ns: np.ndarray, bin_min_ns: np.ndarray, min_fit_bins: int = 10) -> ClockFit:
+    """Least-squares line through per-bin minima of ``arrival - device``, lowered onto the envelope.
 
     Parameters
     ----------
     bin_device_ns
-        ``(B,)`` int64 device time of each bin's minimum.
+        ``(B,)`` int64 device time of each bin's minimum; the last bin may still be filling.
     bin_min_ns
         ``(B,)`` int64 minimum of ``arrival - device`` in each bin.
+    min_fit_bins
+        Complete bins needed before a drift is fitted; before that the offset is the smallest
+        minimum and the drift 0 (a slope from a few seconds of jittery minima is worse than none:
+        300 ppm over 10 s is 3 ms).
     """
     d0 = int(bin_device_ns[0])
     x = (bin_device_ns - d0).astype(np.float64)
     y = bin_min_ns.astype(np.float64)
-    if bin_device_ns.shape[0] < 2 or np.ptp(x) <= 0:
+    complete = bin_device_ns.shape[0] - 1  # the newest bin may not have seen its smallest latency yet
+    if complete < min_fit_bins or np.ptp(x[:complete]) <= 0:
         return ClockFit(float(y.min()), 0.0, d0)
-    slope, intercept = np.polyfit(x, y, 1)
+    slope, intercept = np.polyfit(x[:complete], y[:complete], 1)
     # A line through the minima can sit above some minima; lower it onto the envelope.
     intercept += float(np.min(y - (intercept + slope * x)))
     return ClockFit(float(intercept), float(slope), d0)

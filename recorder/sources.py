@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import sys
 import time
 from abc import ABC, abstractmethod
@@ -222,6 +223,8 @@ class KinectSource(Source):
 
 # --- webcams ---------------------------------------------------------------------------------
 
+SELECT_TIMEOUT_S = 2
+
 
 class WebcamSource(Source):
     """A UVC webcam through OpenCV (V4L2 on Linux): MJPG, fixed exposure and focus where it allows.
@@ -263,6 +266,9 @@ class WebcamSource(Source):
 
     def open(self) -> tuple[StreamSpec, ...]:
         cv = self.cv
+        # V4L2 waits this long in select() for a frame before read() fails (OpenCV's default: 10 s;
+        # read once per process, so set before the first capture opens).
+        os.environ.setdefault("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", str(SELECT_TIMEOUT_S))
         backend = cv.CAP_V4L2 if sys.platform.startswith("linux") else cv.CAP_ANY
         cap = cv.VideoCapture(self.index, backend)
         if not cap.isOpened():

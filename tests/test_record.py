@@ -24,7 +24,7 @@ from recorder.config import load_procedure
 from recorder.guidance import ASSEMBLY_COMPLETE, RECORDING_INITIATED, Guide, Trigger
 from recorder.rig import Camera, Rig
 from recorder.session import SessionWriter, open_session
-from recorder.sources import KinectSource, ReplaySource, SimClock, SourceError, WebcamSource, build_sources
+from recorder.sources import KinectSource, ReplaySource, SimClock, SourceError, SourceTimeout, WebcamSource, build_sources
 
 ASMCHECK = [sys.executable, "-m", "asmcheck"]
 NS = 1_000_000_000
@@ -67,7 +67,7 @@ def test_clock_aligner_follows_a_drifting_device_clock() -> None:
     assert np.all(np.diff(mapped) > 0) and np.all(mapped <= arrival)
     assert abs(aligner.summary()["drift_ppm"] - 300.0 / (1 - 300e-6)) < 5.0
     naive = (arrival - capture_host) / 1e6  # host arrival stamps: jitter of the latency itself
-    assert np.std(err[300:]) < np.std(naive) / 3
+    assert np.std(err[300:]) < np.std(naive) / 20
 
 
 def test_interval_monitor_counts_missed_and_late() -> None:
@@ -142,8 +142,11 @@ def test_replay_keeps_frames_timing_and_device_clock(tmp_path: Path) -> None:
     for name, info in original.streams.items():
         assert replayed.frame_count(name) == 45
         a, b = original.timestamps(name), replayed.timestamps(name)
-        # relative timing kept to within scheduling jitter; device times passed through unchanged
-        assert np.abs(np.diff(b.host_time_ns) - np.diff(a.host_time_ns)).max() < 15e6
+        # relative timing kept to within scheduling jitter (the Kinect's clock map settles over its
+        # first frames, as its lower envelope finds the smallest latency); device times passed through unchanged
+        skip = 5 if info.spec.camera == "kinect" else 0
+        err = np.abs(np.diff(b.host_time_ns) - np.diff(a.host_time_ns))[skip:]
+        assert np.median(err) < 2e6 and err.max() < 33e6, (name, np.median(err), err.max())
         np.testing.assert_array_equal(b.device_time_ns, a.device_time_ns)
         if info.spec.kind == "depth":
             for i, frame in enumerate(replayed.frames(name)):
@@ -393,3 +396,43 @@ def test_options_are_checked() -> None:
     with pytest.raises(RecorderError, match="--duration"):
         RecordOptions(duration_s=-1)
     assert dataclasses.replace(quick(), queue_s=1.0).queue_s == 1.0
+
+
+def test_kinect_timeout_and_unplug(tmp_path: Path) -> None:
+    source = KinectSource("kinect", 0, 5, resolution="720P", sdk=make_pyk4a([KinectDevice()]))
+    source.open()
+    with pytest.raises(SourceTimeout):
+        source.read(0.02)  # 5 fps: nothing within 20 ms (pyk4a raises K4ATimeoutException)
+    assert len(source.read(0.5)) == 2
+    source.close()
+    device = KinectDevice(unplug_after=20)
+    cv = make_cv2({0: WebcamDevice()})
+    sources = [KinectSource("kinect", 0, 30, resolution="720P", sdk=make_pyk4a([device])), WebcamSource("left", 0, 96, 64, cv=cv)]
+    Recorder(tmp_path / "k", sources, kinect_rig(), load_procedure(), quick(duration_s=1.5), guide=False).run()
+    meta = json.loads((tmp_path / "k" / "session.json").read_text())
+    assert meta["status"] == "complete"
+    assert sorted(f["stream"] for f in meta["failed_streams"]) == ["kinect", "kinect_depth"]
+    assert "K4A_WAIT_RESULT_FAILED" in meta["failed_streams"][0]["reason"]
+    assert open_session(tmp_path / "k").frame_count("kinect") == 20
+
+
+def test_start_key_and_quit_before_start(tmp_path: Path) -> None:
+    cv = make_cv2({0: WebcamDevice()})
+    rec = Recorder(tmp_path / "q", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), load_procedure(), quick(wait_for_start=True), guide=False)
+    rec.commands.put("stop")
+    assert rec.run() is None and not (tmp_path / "q").exists()
+    cv = make_cv2({0: WebcamDevice()})
+    rec = Recorder(
+        tmp_path / "s", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), load_procedure(), quick(wait_for_start=True, duration_s=0.5), guide=False
+    )
+    rec.commands.put("next")
+    assert rec.run() == tmp_path / "s" and open_session(tmp_path / "s").complete
+
+
+def test_record_refuses_options_that_would_be_ignored(tmp_path: Path) -> None:
+    src = write_session(tmp_path / "src", n_frames=3)
+    r = subprocess.run([*ASMCHECK, "record", str(tmp_path / "x"), "--source", f"replay:{src}", "--scale", "0.5"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--scale: only for --source sim" in r.stderr
+    r = subprocess.run([*ASMCHECK, "record", str(tmp_path / "y"), "--stage-models", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--stage-models needs --live" in r.stderr
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

@@ -3,10 +3,12 @@
 Action k (taking the workpiece from stage k to k + 1) ends at the confirmed transition to stage
 k + 1 and starts when the hand enters work area k (the right hand's palm centre inside the area's
 box, grown by a margin and extended upwards), searched after the previous action's end; if the
-hand is never seen there, it starts at the previous action's end (flagged). Flags: ``repeated``
+hand is never seen there, it starts at the previous action's end. Flags: ``repeated``
 (an action completed again after a backward transition, i.e. rework), ``missing`` (never
-completed), ``out of order`` (completed before the action before it). Output
-``analysis/actions.json``.
+completed), ``out of order`` (completed before the action before it), and ``hand went to area b
+before area a``: during the action the hand dwelt (``VISIT_DWELL_S``) in another action's work
+area (the box itself, no margin, extended upwards) before its own, the trace of a part taken in the
+wrong order or of a skipped action. Output ``analysis/actions.json``.
 """
 
 from __future__ import annotations
@@ -27,6 +29,17 @@ from recorder.errors import SessionError
 
 OUTPUT = "actions.json"
 PALM = [0, 5, 9, 13, 17]
+VISIT_DWELL_S = 0.3  # a visit to a work area: the palm in its box for at least this long
+
+
+def first_visit(inside: np.ndarray, dwell: int) -> int | None:
+    """Index of the first run of at least ``dwell`` consecutive True values in ``(T,)`` bool, or ``None``."""
+    if dwell <= 1:
+        hits = np.flatnonzero(inside)
+        return int(hits[0]) if hits.size else None
+    run = np.convolve(inside.astype(int), np.ones(dwell, int), mode="valid")
+    hits = np.flatnonzero(run == dwell)
+    return int(hits[0]) if hits.size else None
 
 
 def in_area(points: np.ndarray, area: WorkArea, margin_m: float = 0.05, above_m: float = 0.25) -> np.ndarray:
@@ -58,6 +71,8 @@ def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndar
     completed: dict[int, int] = {}
     prev_end = 0
     flags = []
+    period_s = float(np.median(np.diff(time_ns))) / 1e9 if len(time_ns) > 1 else 1.0
+    dwell = max(2, round(VISIT_DWELL_S / period_s)) if period_s > 0 else 2
     for tr in transitions:
         if tr["to"] != tr["from"] + 1:
             flags.append(f"stage went back {tr['from']} -> {tr['to']} at frame set {tr['set_index']} (rework)")
@@ -75,6 +90,14 @@ def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndar
             if hits.size:
                 start, how = prev_end + int(hits[0]), f"hand entered area {action.area}"
         item_flags = []
+        if palm is not None:
+            own = first_visit(in_area(palm[prev_end:end], procedure.area(action.area), margin_m=0.0), dwell)
+            for other in procedure.actions:
+                if other.area == action.area:
+                    continue
+                seen = first_visit(in_area(palm[prev_end:end], procedure.area(other.area), margin_m=0.0), dwell)
+                if seen is not None and (own is None or seen < own):
+                    item_flags.append(f"hand went to area {other.area} (action {other.id}'s part) before area {action.area}")
         if action.id in completed:
             item_flags.append("repeated")
         if any(a > action.id for a in completed):

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from analysis import actions, depth, keypoints2d, keypoints3d, stages, sync
+from analysis import actions, depth, keypoints2d, keypoints3d, score, stages, sync, verdict
 from analysis.context import StepContext
 from recorder.config import Procedure, load_procedure
 from recorder.errors import ConfigError
@@ -76,6 +76,15 @@ def _stage_settings(proc: Procedure) -> dict[str, Any]:
     folder = proc.settings.stages.models
     files = sorted(Path(folder).glob("*")) if folder else []
     return {**asdict(proc.settings.stages), "model_files": {f.name: [f.stat().st_size, f.stat().st_mtime_ns] for f in files}}
+
+
+def _score_settings(proc: Procedure) -> dict[str, Any]:
+    """The score settings plus the size and time of the model and template files (new ones rerun the step)."""
+    from analysis.templates import template_dir
+
+    files = sorted(Path(proc.settings.score.model).glob("*")) if proc.settings.score.model else []
+    files += sorted(template_dir(proc).glob("*"))
+    return {**asdict(proc.settings.score), "files": {str(f): [f.stat().st_size, f.stat().st_mtime_ns] for f in files if f.is_file()}}
 
 
 def _colour_streams(session: Session) -> list[Path]:
@@ -143,7 +152,26 @@ STEPS: tuple[Step, ...] = (
         inputs=_analysis(stages.OUTPUT, stages.TRANSITIONS, keypoints3d.OUTPUT),
         settings=lambda proc: {"actions": [asdict(a) for a in proc.actions], "areas": [asdict(a) for a in proc.areas]},
         run=actions.run,
+        version=2,
         optional=lambda proc: None if proc.settings.stages.models else "needs the stages step",
+    ),
+    Step(
+        name="score",
+        help="each action's similarity to the standard template (Siamese Transformer), pass or fail against a threshold",
+        outputs=(score.OUTPUT,),
+        inputs=lambda s: [*_analysis(actions.OUTPUT, keypoints3d.OUTPUT)(s)],
+        settings=_score_settings,
+        run=score.run,
+        optional=score.missing,
+    ),
+    Step(
+        name="verdict",
+        help="pass only if the stages went 1 -> N in order and every action was found and passed; report.json",
+        outputs=(verdict.OUTPUT,),
+        inputs=_analysis(stages.TRANSITIONS, actions.OUTPUT, score.OUTPUT),
+        settings=lambda proc: {"stages": [asdict(s) for s in proc.stages]},
+        run=verdict.run,
+        optional=verdict.missing,
     ),
 )
 

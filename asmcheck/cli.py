@@ -342,13 +342,18 @@ def analyze(
 
     Steps, in order: sync (frame sets by nearest host timestamp), keypoints2d (MediaPipe in every view), depth (Kinect depth at the
     keypoints), keypoints3d (DLT + Levenberg-Marquardt fusion with depth), smooth (temporal filter), stages (YOLO group on the
-    fixture crops; needs settings.stages.models), actions (actions between the stage transitions), review (everything as one
-    Rerun recording, SESSION/analysis/review.rrd; open it with `asmcheck review SESSION`).
+    fixture crops; needs settings.stages.models), actions (actions between the stage transitions), score (each action's
+    similarity to the registered template; needs settings.score.model), verdict (SESSION/analysis/report.json), review
+    (everything as one Rerun recording, SESSION/analysis/review.rrd; open it with `asmcheck review SESSION`).
+
+    Exit code: 0 when the verdict is PASS (or no verdict could be given: the reason is printed), 1 when it is FAIL,
+    2 for bad input.
     """
     from analysis.pipeline import STEPS, run_pipeline
+    from analysis.verdict import read_report, report_lines
     from review.build import STEP as REVIEW
 
-    run_pipeline(
+    outcomes = run_pipeline(
         session,
         steps=(*STEPS, REVIEW),
         from_step=from_step,
@@ -358,6 +363,14 @@ def analyze(
         reporter=_RichReporter(),
         hand_model=hand_model,
     )
+    verdict = next(o for o in outcomes if o.name == "verdict")
+    if verdict.status == "skipped" and verdict.reason != "up to date":
+        typer.echo(f"no verdict: {verdict.reason}")
+        return
+    report = read_report(session)
+    typer.echo("\n".join(report_lines(report)))
+    if report["verdict"] != "pass":
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -443,6 +456,7 @@ def simulate_session_cmd(
     fps: Annotated[float, typer.Option(help="Frame rate of every stream.")] = 30.0,
     drop_rate: Annotated[float, typer.Option(help="Fraction of frames each camera drops.")] = 0.0,
     drift_ppm: Annotated[float, typer.Option(help="Kinect device-clock drift against the host, ppm.")] = 80.0,
+    table: Annotated[str, typer.Option(help="Table top: esd (blue-grey ESD mat) | wood (the first simulator versions' top).")] = "esd",
     procedure: ProcedureOpt = None,
     rig: RigOpt = None,
 ) -> None:
@@ -452,7 +466,15 @@ def simulate_session_cmd(
     from recorder.sim.station import SimOptions, simulate_session
 
     options = SimOptions(
-        seed=seed, scale=scale, operator=operator, deviation=deviation, duration_s=duration, fps=fps, drop_rate=drop_rate, kinect_drift_ppm=drift_ppm
+        seed=seed,
+        scale=scale,
+        operator=operator,
+        deviation=deviation,
+        duration_s=duration,
+        fps=fps,
+        drop_rate=drop_rate,
+        kinect_drift_ppm=drift_ppm,
+        table=table,
     )
     proc = load_procedure(procedure)
     the_rig = None if rig is None else load_rig(rig)

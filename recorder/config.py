@@ -93,6 +93,17 @@ class StageSettings:
 
 
 @dataclass(frozen=True)
+class ScoreSettings:
+    """Per-action similarity to the standard template (thesis 3.3, 5.3)."""
+
+    model: str = _setting("", "folder written by `asmcheck train similarity` (relative paths: to the working directory); empty: no score step")
+    threshold: float = _setting(
+        0.5, "an action passes when its similarity to the template is at least this (calibrate it with `asmcheck eval score`)", min=0.0, max=1.0
+    )
+    min_hand_share: float = _setting(0.3, "an action is scored only if the hand was fused in at least this share of its frame sets", min=0.0, max=1.0)
+
+
+@dataclass(frozen=True)
 class ReviewSettings:
     """What the Rerun review recording (``analysis/review.rrd``) holds."""
 
@@ -114,6 +125,7 @@ class Settings:
     fusion: FusionSettings = field(default_factory=FusionSettings)
     smoothing: SmoothingSettings = field(default_factory=SmoothingSettings)
     stages: StageSettings = field(default_factory=StageSettings)
+    score: ScoreSettings = field(default_factory=ScoreSettings)
     review: ReviewSettings = field(default_factory=ReviewSettings)
 
 

@@ -24,8 +24,10 @@ def test_full_pipeline_on_a_simulated_session(tmp_path: Path) -> None:
 
     session = simulate_session(tmp_path / "s", SimOptions(seed=4, scale=0.35, fps=5.0)).path
     outcomes = run_pipeline(session, overrides=["settings.keypoints.detection_confidence=0.5"])
-    assert [o.name for o in outcomes] == step_names() == ["sync", "keypoints2d", "depth", "keypoints3d", "smooth", "stages", "actions"]
-    assert outcomes[-2].status == "skipped" and "no stage models" in outcomes[-2].reason and outcomes[-1].status == "skipped"
+    assert [o.name for o in outcomes] == step_names() == ["sync", "keypoints2d", "depth", "keypoints3d", "smooth", "stages", "actions", "score", "verdict"]
+    by = {o.name: o for o in outcomes}
+    assert by["stages"].status == "skipped" and "no stage models" in by["stages"].reason
+    assert all(by[n].status == "skipped" and "needs the stages step" in by[n].reason for n in ("actions", "score", "verdict"))
     k = read_keypoints3d(session / "analysis" / "keypoints3d.parquet")
     T = len(k["time_ns"])
     assert k["X"].shape == (T, 21, 3) and T > 50

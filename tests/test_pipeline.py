@@ -83,4 +83,4 @@ def test_empty_reference_stream_is_an_error(tmp_path: Path) -> None:
 
 
 def test_step_names() -> None:
-    assert pipeline.step_names() == ["sync", "keypoints2d", "depth", "keypoints3d", "smooth", "stages", "actions"]
+    assert pipeline.step_names() == ["sync", "keypoints2d", "depth", "keypoints3d", "smooth", "stages", "actions", "score", "verdict"]

@@ -33,7 +33,7 @@ def analysed(tmp_path_factory) -> Path:
     train_stage_models([session, session], root / "models", load_procedure(), mode="single", epochs=1, imgsz=64, stride=2, batch=16)
     overrides = ["settings.keypoints.detection_confidence=0.5", f'settings.stages.models="{root / "models"}"', "settings.review.depth_every=10"]
     outcomes = run_pipeline(session, steps=(*STEPS, STEP), overrides=overrides)
-    assert [o.status for o in outcomes] == ["ran"] * len(outcomes) and outcomes[-1].name == "review"
+    assert [o.name for o in outcomes if o.status != "ran"] == ["score", "verdict"] and outcomes[-1].name == "review"  # no similarity model here
     return session
 
 

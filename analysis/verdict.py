@@ -1,0 +1,121 @@
+"""Verdict step: pass or fail for the whole assembly (thesis 5.3), with every reason.
+
+A session passes only if the stages went 1 -> N in order (forward one stage at a time, no
+backward step, the last stage reached), the actions step found every action once, in order and
+done where it should be, and every action's similarity to the template passed. Each failure names
+the stage or action and why. Output ``analysis/report.json``; ``asmcheck analyze`` exits 0 on a
+pass and 1 on a fail.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from analysis import actions as actions_step
+from analysis import score as score_step
+from analysis.context import StepContext
+from analysis.stages import TRANSITIONS
+from analysis.sync import OUTPUT as SYNC_OUTPUT
+from analysis.sync import read_frame_sets
+from recorder.config import Procedure
+from recorder.errors import AsmcheckError
+
+OUTPUT = "report.json"
+
+
+def stage_failures(procedure: Procedure, transitions: list[dict], time_s: np.ndarray) -> list[dict]:
+    """Failures of the stage sequence: backward steps, skipped stages, the last stage not reached.
+
+    ``time_s`` is the ``(T,)`` time of every frame set, seconds from the first.
+    """
+    n = len(procedure.stages)
+    out = []
+    for tr in transitions:
+        at = f"{time_s[min(tr['set_index'], len(time_s) - 1)]:.1f} s"
+        if tr["to"] < tr["from"]:
+            out.append({"kind": "stage", "stage": tr["from"], "reason": f"stage went back {tr['from']} -> {tr['to']} at {at} (rework)"})
+        elif tr["to"] > tr["from"] + 1:
+            skipped = ", ".join(str(s) for s in range(tr["from"] + 1, tr["to"]))
+            out.append({"kind": "stage", "stage": tr["from"] + 1, "reason": f"stage jumped {tr['from']} -> {tr['to']} at {at}: stage {skipped} skipped"})
+    final = transitions[-1]["to"] if transitions else 1
+    if final != n:
+        out.append({"kind": "stage", "stage": final + 1, "reason": f"the assembly ended at stage {final} of {n}: stage {final + 1} never reached"})
+    return out
+
+
+def action_failures(acts: dict) -> list[dict]:
+    """Failures found by the actions step (missing, repeated, out of order, wrong area)."""
+    out = []
+    for m in acts.get("missing", []):
+        out.append({"kind": "action", "action": m, "reason": f"action {m} never completed"})
+    for act in acts.get("actions", []):
+        for flag in act.get("flags", []):
+            out.append({"kind": "action", "action": act["action"], "reason": f"action {act['action']} ({act['name']}): {flag}"})
+    return out
+
+
+def score_failures(scores: dict) -> list[dict]:
+    """Actions whose similarity to the template did not pass (or could not be scored)."""
+    return [
+        {"kind": "similarity", "action": r["action"], "reason": f"action {r['action']} ({r['name']}): {r['reason']}"}
+        for r in scores.get("actions", [])
+        if not r["passed"]
+    ]
+
+
+def decide(procedure: Procedure, transitions: list[dict], acts: dict, scores: dict, time_s: np.ndarray) -> dict[str, Any]:
+    """The verdict: ``{"verdict": "pass" | "fail", "failures": [...], "actions": [...]}``."""
+    failures = stage_failures(procedure, transitions, time_s) + action_failures(acts) + score_failures(scores)
+    by_action = {r["action"]: r for r in scores.get("actions", [])}
+    actions = []
+    for act in acts.get("actions", []):
+        r = by_action.get(act["action"], {})
+        actions.append(
+            {
+                "action": act["action"],
+                "name": act["name"],
+                "start_s": float(time_s[act["start_set"]]),
+                "end_s": float(time_s[act["end_set"]]),
+                "similarity": r.get("similarity"),
+                "passed": bool(r.get("passed", False)) and not act.get("flags"),
+            }
+        )
+    return {"verdict": "fail" if failures else "pass", "failures": failures, "actions": actions}
+
+
+def missing(procedure: Procedure) -> str | None:
+    """Why the verdict cannot be given, or ``None``."""
+    return score_step.missing(procedure)
+
+
+def run(ctx: StepContext) -> list[str]:
+    """The pipeline step (see the module docstring)."""
+    transitions = json.loads((ctx.analysis_dir / TRANSITIONS).read_text(encoding="utf-8"))["transitions"]
+    acts = actions_step.read_actions(ctx.session.path)
+    scores = score_step.read_scores(ctx.session.path)
+    t = read_frame_sets(ctx.analysis_dir / SYNC_OUTPUT).time_ns
+    report = decide(ctx.procedure, transitions, acts, scores, (t - t[0]) / 1e9)
+    report.update(session=str(ctx.session.path), procedure=ctx.procedure.name, template=scores.get("template"), complete_recording=ctx.session.complete)
+    ctx.output(OUTPUT).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    ctx.progress(1, 1)
+    return report_lines(report)
+
+
+def report_lines(report: dict) -> list[str]:
+    """The verdict for the terminal: one line, then one per failure."""
+    lines = [f"VERDICT: {report['verdict'].upper()}" + ("" if report["verdict"] == "pass" else f" ({len(report['failures'])} reasons)")]
+    lines += [f"  - {f['reason']}" for f in report["failures"]]
+    return lines
+
+
+def read_report(session_path: Path) -> dict:
+    """``analysis/report.json`` of a session."""
+    path = Path(session_path) / "analysis" / OUTPUT
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise AsmcheckError(path, "missing: run `asmcheck analyze` first") from None

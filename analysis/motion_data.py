@@ -130,3 +130,40 @@ def session_actions(session_path: Path) -> list[Motion]:
         for act in acts.get("actions", [])
         if act["end_set"] > act["start_set"]
     ]
+
+
+def fused_frames(joints: np.ndarray) -> np.ndarray:
+    """The frames of ``(T, 21, 3)`` joints in which every joint was fused (the others are left out)."""
+    return joints[np.all(np.isfinite(joints), axis=(1, 2))]
+
+
+def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
+    """Actions of every analysed SESSION under ``root`` (``root`` itself or its subfolders), for training.
+
+    The label is the action id; an action the simulator's truth marks as done with the wrong motion
+    is labelled ``<id>-wrong-motion``, a different class, so that it pairs as *different* with the
+    correct executions. Frames without a fused hand are left out; actions with fewer than
+    ``min_frames`` fused frames are skipped.
+    """
+    import json as _json
+
+    root = Path(root)
+    folders = [root] if (root / "analysis" / "actions.json").exists() else sorted(p for p in root.iterdir() if (p / "analysis" / "actions.json").exists())
+    if not folders:
+        raise AsmcheckError(root, "no analysed sessions here (SESSION/analysis/actions.json)")
+    out = []
+    for folder in folders:
+        wrong: set[str] = set()
+        truth = folder / "ground_truth" / "truth.json"
+        if truth.exists():
+            for dev in _json.loads(truth.read_text(encoding="utf-8")).get("deviations", []):
+                if dev.get("mode") == "wrong-motion":
+                    wrong.add(str(dev["action"]))
+        for m in session_actions(folder):
+            joints = fused_frames(m.joints)
+            if len(joints) < min_frames:
+                logger.warning("%s: action %s has %d fused frames, skipped", folder, m.action, len(joints))
+                continue
+            label = f"{m.action}-wrong-motion" if m.action in wrong else m.action
+            out.append(Motion(joints, label, m.subject, m.source))
+    return out

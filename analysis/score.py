@@ -135,3 +135,33 @@ def read_scores(session_path: Path) -> dict:
         return json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise AsmcheckError(path, "missing: run `asmcheck analyze` with a similarity model and a template") from None
+
+
+def calibrate_threshold(session_paths: list[Path], procedure: Procedure, template: Template, model: Any) -> dict[str, Any]:
+    """Choose ``settings.score.threshold`` on labelled analysed sessions.
+
+    Every action of every session is scored against the template; an action is *correct* unless
+    the session's simulator truth (``ground_truth/truth.json``) marks it as done with the wrong
+    motion. The threshold that best separates the two (accuracy over actions) is returned with
+    the per-action rows. Actions with too little hand data are listed and left out.
+    """
+    from analysis.similarity import best_threshold, pair_metrics
+
+    rows = []
+    for path in session_paths:
+        path = Path(path)
+        wrong: set[int] = set()
+        truth = path / "ground_truth" / "truth.json"
+        if truth.exists():
+            wrong = {int(d["action"]) for d in json.loads(truth.read_text(encoding="utf-8")).get("deviations", []) if d.get("mode") == "wrong-motion"}
+        acts = actions_step.read_actions(path)
+        X = read_keypoints3d(path / "analysis" / KEYPOINTS)["X"]
+        for r in score_actions(procedure, acts, X, template, model):
+            rows.append({"session": path.name, **r, "correct": r["action"] not in wrong})
+    scored = [r for r in rows if r["similarity"] is not None]
+    if not scored or len({r["correct"] for r in scored}) < 2:
+        raise AsmcheckError(None, "need scored actions of both kinds (correct, and wrong-motion from the simulator's truth) to calibrate")
+    s = np.array([r["similarity"] for r in scored])
+    y = np.array([r["correct"] for r in scored])
+    th = best_threshold(s, y)
+    return {"threshold": float(th), "metrics": pair_metrics(s, y, th), "rows": rows}

@@ -153,17 +153,27 @@ def train(
     progress: Callable[[int, int, dict], None] | None = None,
     train_pairs: np.ndarray | None = None,
     val_pairs: np.ndarray | None = None,
+    init: dict | None = None,
 ) -> TrainResult:
     """Train on pairs drawn afresh every epoch from ``train_motions`` (or the fixed ``train_pairs``,
     rows ``i, j, same``); validate on a fixed balanced pair set of ``val_motions`` (or ``val_pairs``)
-    each epoch, keep the best epoch's weights, choose the threshold on the validation pairs."""
+    each epoch, keep the best epoch's weights, choose the threshold on the validation pairs.
+
+    ``init``: a state dict to start from (fine-tuning a trained model on other data); tensors whose
+    shape differs (the action-class head of another label set) keep their fresh initialisation."""
     torch = _torch()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     norm = config.normalisation
     actions = sorted({m.action for m in train_motions})
     class_of = {a: i for i, a in enumerate(actions)}
-    net = build_network(config, len(actions) if config.class_weight > 0 else 0).to(device)
+    net = build_network(config, len(actions) if config.class_weight > 0 else 0)
+    if init is not None:
+        own = net.state_dict()
+        usable = {k: v for k, v in init.items() if k in own and own[k].shape == v.shape}
+        net.load_state_dict({**own, **usable})
+        logger.info("fine-tuning: %d of %d tensors from the initial model", len(usable), len(own))
+    net = net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.epochs)
     bce = torch.nn.BCEWithLogitsLoss()

@@ -758,14 +758,12 @@ SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of traini
 
 
 def _load_motions(specs: list[str]):
-    from analysis.motion_data import load_fpha, parse_data_spec
+    from analysis.motion_data import load_fpha, load_sessions, parse_data_spec
 
     motions = []
     for spec in specs:
         kind, path = parse_data_spec(spec)
-        if kind != "fpha":
-            raise AsmcheckError(path, "sessions: data for the similarity model comes with the templates and score steps (not built yet); use fpha:DIR")
-        motions += load_fpha(path)
+        motions += load_fpha(path) if kind == "fpha" else load_sessions(path)
     return motions
 
 
@@ -788,12 +786,27 @@ EpochsOpt = Annotated[int | None, typer.Option(help="Training epochs (default: t
 def train_similarity(
     data: DataOpt,
     out: Annotated[Path, typer.Option(help="New folder for model.safetensors and model.json.")],
-    config: ConfigOpt = "default",
+    config: Annotated[
+        str | None,
+        typer.Option(
+            "--config", help="default (asmcheck's, chosen by measurement) or thesis (d_model 128, 8 heads, 100 frames, no augmentation).", show_default=False
+        ),
+    ] = None,
     epochs: EpochsOpt = None,
     seed: SeedOpt = 0,
     device: Annotated[str, typer.Option(help="cpu, or cuda where there is one.")] = "cpu",
+    init: Annotated[
+        Path | None,
+        typer.Option(
+            help="Fine-tune: start from this trained model (its architecture and normalisation), e.g. an FPHA model on sessions:DIR.", show_default=False
+        ),
+    ] = None,
 ) -> None:
-    """Train the Siamese Transformer on same/different-action pairs; 15% of the sequences (per action) validate and set the threshold."""
+    """Train the Siamese Transformer on same/different-action pairs; 15% of the sequences (per action) validate and set the threshold.
+
+    Data: fpha:DIR (FPHA's Hand_pose_annotation_v1), or sessions:DIR (analysed sessions; actions the simulator's truth marks as
+    done with the wrong motion are their own class). Fine-tuning an FPHA model on session data: --init MODEL_DIR.
+    """
     import numpy as np
 
     from analysis.similarity import best_threshold, draw_pairs
@@ -803,7 +816,18 @@ def train_similarity(
     if out.exists() and any(out.iterdir()):
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
     motions = _load_motions(data)
-    cfg = _similarity_config(config, epochs)
+    start = None
+    if init is not None:
+        if config is not None:
+            raise AsmcheckError(init, "--init takes the configuration of that model: leave out --config")
+        from analysis.similarity_eval import with_epochs
+        from analysis.similarity_model import load_model
+
+        base = load_model(init)
+        cfg = with_epochs(base.config, epochs)
+        start = base.network.state_dict()
+    else:
+        cfg = _similarity_config(config or "default", epochs)
     train_m, val_m = split_sequences(motions, 0.15, seed)
     val_pairs = draw_pairs([m.action for m in val_m], min(2000, 20 * len(val_m)), np.random.default_rng(seed + 1))
     with _progress_bar("train") as bar:
@@ -816,6 +840,7 @@ def train_similarity(
             device,
             progress=lambda e, n, h: bar.update(task, completed=e, description=f"val acc {h['val_accuracy']:.3f}"),
             val_pairs=val_pairs,
+            init=start,
         )
     dtw_th = best_threshold(dtw_scores(val_m, val_pairs), val_pairs[:, 2])
     extra = {
@@ -824,10 +849,45 @@ def train_similarity(
         "train_sequences": len(train_m),
         "val_sequences": len(val_m),
         "dtw_threshold": dtw_th,
+        "init": None if init is None else str(init),
     }
     save_model(out, result, extra)
     typer.echo(f"validation: accuracy {result.val['accuracy']:.3f}, ROC-AUC {result.val['auc']:.3f} at threshold {result.threshold:.3f}")
     typer.echo(f"trained in {result.seconds:.0f} s ({result.step_ms:.0f} ms per step of {cfg.batch} pairs); wrote {out}")
+
+
+@eval_app.command("score")
+def eval_score(
+    sessions: Annotated[
+        list[Path], typer.Option("--sessions", help="Analysed simulated sessions, correct and wrong-motion ones (their truth labels the actions).")
+    ],
+    model: Annotated[Path | None, typer.Option(help="Similarity model (default: settings.score.model).", show_default=False)] = None,
+    procedure: ProcedureOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """Calibrate settings.score.threshold: score every action against the template; print the threshold that best
+    separates correct from wrong-motion actions."""
+    from analysis.score import calibrate_threshold
+    from analysis.similarity_model import load_model
+    from analysis.templates import load_template, template_dir
+    from recorder.config import load_procedure
+
+    proc = load_procedure(procedure, settings or ())
+    template = load_template(proc)
+    if template is None:
+        raise AsmcheckError(template_dir(proc), f"no template registered for {proc.name!r} (asmcheck template add SESSION)")
+    folder = model or (Path(proc.settings.score.model) if proc.settings.score.model else None)
+    if folder is None:
+        raise AsmcheckError(None, "give --model DIR or set settings.score.model")
+    result = calibrate_threshold(sessions, proc, template, load_model(folder))
+    typer.echo("| session | action | similarity | truth |")
+    typer.echo("|---|---|---|---|")
+    for r in result["rows"]:
+        sim = "-" if r["similarity"] is None else f"{r['similarity']:.3f}"
+        typer.echo(f"| {r['session']} | {r['action']} {r['name']} | {sim} | {'correct' if r['correct'] else 'wrong motion'} |")
+    m = result["metrics"]
+    n = sum(r["similarity"] is not None for r in result["rows"])
+    typer.echo(f"threshold: {result['threshold']:.3f}  (accuracy {m['accuracy']:.3f}, ROC-AUC {m['auc']:.3f} over {n} scored actions)")
 
 
 @eval_app.command("similarity")

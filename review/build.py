@@ -20,8 +20,10 @@ import rerun as rr
 from analysis import actions as actions_step
 from analysis import keypoints2d as kp2d_step
 from analysis import keypoints3d as kp3d_step
+from analysis import score as score_step
 from analysis import stages as stages_step
 from analysis import sync as sync_step
+from analysis import verdict as verdict_step
 from analysis.context import StepContext
 from analysis.pipeline import Step
 from analysis.similarity import resample
@@ -40,8 +42,10 @@ from review.log import (
     log_keypoints2d,
     log_procedure,
     log_rig,
+    log_scores,
     log_stages,
     log_template_hand,
+    log_verdict,
     log_video,
     log_world,
     read_events,
@@ -172,6 +176,14 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
             log_template_hand(rec, X, frame, set_time)
             summary.logged.append("template hand")
             summary.logged += _log_template_videos(rec, template, src, frame, set_time, settings.crf)
+    if (a / score_step.OUTPUT).exists():
+        log_scores(rec, json.loads((a / score_step.OUTPUT).read_text(encoding="utf-8")), set_time)
+        summary.logged.append("similarity per action")
+    if (a / verdict_step.OUTPUT).exists():
+        log_verdict(rec, json.loads((a / verdict_step.OUTPUT).read_text(encoding="utf-8")), set_time)
+        summary.logged.append("verdict")
+    else:
+        summary.skipped.append("verdict (no similarity model or template)")
     events = session.path / "events.jsonl"
     if events.exists():
         log_events(rec, read_events(events), sets.time_ns)
@@ -254,7 +266,7 @@ def open_and_write(session_path: Path, procedure: Procedure, out: Path) -> Revie
 
 def _inputs(session: Session) -> list[Path]:
     a = session.analysis_dir
-    outputs = [kp2d_step.OUTPUT, kp3d_step.OUTPUT, stages_step.OUTPUT, actions_step.OUTPUT, sync_step.OUTPUT]
+    outputs = [kp2d_step.OUTPUT, kp3d_step.OUTPUT, stages_step.OUTPUT, actions_step.OUTPUT, sync_step.OUTPUT, score_step.OUTPUT, verdict_step.OUTPUT]
     files = [session.path / "calibration.json", *(a / n for n in outputs if (a / n).exists())]
     files += [p for info in session.streams.values() for p in session.stream_files(info.name)]
     if (session.path / "events.jsonl").exists():

@@ -82,6 +82,8 @@ def template_image(name: str) -> str:
 STAGES = "stages"
 ACTIONS = "actions"
 EVENTS = "events"
+SCORES = "scores"  # each action's similarity to the template
+VERDICT = "verdict"
 
 
 def stage_series(name: str) -> str:
@@ -110,9 +112,10 @@ def blueprint(cameras: Sequence[str], look_at_m: Sequence[float] | None = None, 
             rrb.Spatial3DView(origin="world", name="3D", eye_controls=eye),
             rrb.Horizontal(
                 rrb.TimeSeriesView(origin=STAGES, name="stages"),
+                rrb.Vertical(rrb.TimeSeriesView(origin=SCORES, name="similarity"), rrb.TextLogView(origin=VERDICT, name="verdict")),
                 rrb.TextLogView(origin=ACTIONS, name="actions"),
                 rrb.TextLogView(origin=EVENTS, name="events"),
-                column_shares=[2, 1, 1],
+                column_shares=[2, 1, 1, 1],
             ),
             row_shares=[*shares, 3.0, 1.5],
         ),

@@ -193,6 +193,41 @@ def log_actions(rec: rr.RecordingStream, actions: dict, frame_time_ns: np.ndarra
     )
 
 
+def log_scores(rec: rr.RecordingStream, scores: dict, frame_time_ns: np.ndarray) -> None:
+    """Each action's similarity to the template (``scores.json``) as a series at the action's end, and as text."""
+    rows = [r for r in scores.get("actions", [])]
+    if not rows:
+        return
+    frame = np.array([r["end_set"] for r in rows], np.int64)
+    order = np.argsort(frame, kind="stable")
+    rows = [rows[i] for i in order]
+    frame = frame[order]
+    text = [
+        f"action {r['action']} ({r['name']}): similarity {'-' if r['similarity'] is None else format(r['similarity'], '.2f')} "
+        f"{'pass' if r['passed'] else 'FAIL: ' + r['reason']}"
+        for r in rows
+    ]
+    level = ["INFO" if r["passed"] else "WARN" for r in rows]
+    rec.send_columns(layout.ACTIONS, indexes=_times(frame, frame_time_ns[frame]), columns=rr.TextLog.columns(text=text, level=level))
+    scored = [i for i, r in enumerate(rows) if r["similarity"] is not None]
+    if scored:
+        rec.log(layout.SCORES, rr.SeriesPoints(names="similarity to the template"), static=True)
+        rec.send_columns(
+            layout.SCORES,
+            indexes=_times(frame[scored], frame_time_ns[frame[scored]]),
+            columns=rr.Scalars.columns(scalars=[rows[i]["similarity"] for i in scored]),
+        )
+
+
+def log_verdict(rec: rr.RecordingStream, report: dict, frame_time_ns: np.ndarray) -> None:
+    """The verdict (``report.json``) and each reason, as text at the last frame set."""
+    last = len(frame_time_ns) - 1
+    text = [f"VERDICT: {report['verdict'].upper()}"] + [f"  {f['reason']}" for f in report.get("failures", [])]
+    level = ["INFO" if report["verdict"] == "pass" else "ERROR"] + ["WARN"] * (len(text) - 1)
+    frame = np.full(len(text), last, np.int64)
+    rec.send_columns(layout.VERDICT, indexes=_times(frame, frame_time_ns[frame]), columns=rr.TextLog.columns(text=text, level=level))
+
+
 def read_events(path: Path) -> list[dict]:
     """``events.jsonl`` as a list of records (a torn last line, from a crash, is left out with a warning)."""
     out = []

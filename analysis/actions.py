@@ -7,8 +7,8 @@ hand is never seen there, it starts at the previous action's end. Flags: ``repea
 (an action completed again after a backward transition, i.e. rework), ``missing`` (never
 completed), ``out of order`` (completed before the action before it), and ``hand went to area b
 before area a``: during the action the hand dwelt (``VISIT_DWELL_S``) in another action's work
-area (the box itself, no margin, extended upwards) before its own, the trace of a part taken in the
-wrong order or of a skipped action. Output ``analysis/actions.json``.
+area (:func:`area_sequence`) before its own, the trace of a part taken in the wrong order or of a
+skipped action. Output ``analysis/actions.json``.
 """
 
 from __future__ import annotations
@@ -30,6 +30,21 @@ from recorder.errors import SessionError
 OUTPUT = "actions.json"
 PALM = [0, 5, 9, 13, 17]
 VISIT_DWELL_S = 0.3  # a visit to a work area: the palm in its box for at least this long
+
+
+def area_sequence(procedure: Procedure, palm: np.ndarray) -> np.ndarray:
+    """``(T, 3)`` palm centres -> ``(T,)`` int: the work area the palm is in (0: none). Where the grown
+    boxes of neighbouring areas overlap, the area whose centre is nearest (in the table plane) wins."""
+    out = np.zeros(len(palm), np.int64)
+    best = np.full(len(palm), np.inf)
+    for area in procedure.areas:
+        inside = in_area(palm, area)
+        with np.errstate(invalid="ignore"):
+            d = np.linalg.norm(palm[:, :2] - np.asarray(area.center_m[:2]), axis=1)
+        take = inside & (d < best)
+        out[take] = area.id
+        best[take] = d[take]
+    return out
 
 
 def first_visit(inside: np.ndarray, dwell: int) -> int | None:
@@ -73,6 +88,7 @@ def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndar
     flags = []
     period_s = float(np.median(np.diff(time_ns))) / 1e9 if len(time_ns) > 1 else 1.0
     dwell = max(2, round(VISIT_DWELL_S / period_s)) if period_s > 0 else 2
+    visits = None if palm is None else area_sequence(procedure, palm)
     for tr in transitions:
         if tr["to"] != tr["from"] + 1:
             flags.append(f"stage went back {tr['from']} -> {tr['to']} at frame set {tr['set_index']} (rework)")
@@ -90,12 +106,13 @@ def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndar
             if hits.size:
                 start, how = prev_end + int(hits[0]), f"hand entered area {action.area}"
         item_flags = []
-        if palm is not None:
-            own = first_visit(in_area(palm[prev_end:end], procedure.area(action.area), margin_m=0.0), dwell)
+        if visits is not None:
+            window = visits[prev_end:end]
+            own = first_visit(window == action.area, dwell)
             for other in procedure.actions:
                 if other.area == action.area:
                     continue
-                seen = first_visit(in_area(palm[prev_end:end], procedure.area(other.area), margin_m=0.0), dwell)
+                seen = first_visit(window == other.area, dwell)
                 if seen is not None and (own is None or seen < own):
                     item_flags.append(f"hand went to area {other.area} (action {other.id}'s part) before area {action.area}")
         if action.id in completed:

@@ -50,7 +50,9 @@ def add_template(session_path: Path, procedure: Procedure, root: Path | None = N
     """Register an analysed, correct session's actions as its procedure's template.
 
     Refused when an action is missing, repeated or flagged (a template must be a correct
-    assembly), and when a template exists (unless ``force``).
+    assembly), when an action's hand was fused in fewer than ``settings.score.min_hand_share`` of
+    its frame sets (a template with little hand data makes every later score meaningless), and
+    when a template exists (unless ``force``).
     """
     session_path = Path(session_path).resolve()
     a = session_path / "analysis"
@@ -62,6 +64,13 @@ def add_template(session_path: Path, procedure: Procedure, root: Path | None = N
         problems = "; ".join(acts.get("flags", [])) or f"actions {ids}, expected {expected}"
         raise AsmcheckError(path, f"not a correct assembly, cannot be a template ({problems})")
     X = read_keypoints3d(a / KEYPOINTS)["X"]
+    need = procedure.settings.score.min_hand_share
+    for act in acts["actions"]:
+        seg = X[act["start_set"] : act["end_set"] + 1]
+        share = float(np.all(np.isfinite(seg), axis=(1, 2)).mean()) if len(seg) else 0.0
+        if share < need:
+            problem = f"action {act['action']} ({act['name']}): the hand was fused in {share:.0%} of its frame sets (a template needs {need:.0%})"
+            raise AsmcheckError(a / KEYPOINTS, f"{problem}; choose another session")
     folder = template_dir(procedure, root)
     if (folder / TEMPLATE).exists() and not force:
         raise AsmcheckError(folder, "a template for this procedure exists; pass --force to replace it (nothing was overwritten)")

@@ -859,8 +859,10 @@ def train_similarity(
 @eval_app.command("score")
 def eval_score(
     sessions: Annotated[
-        list[Path], typer.Option("--sessions", help="Analysed simulated sessions, correct and wrong-motion ones (their truth labels the actions).")
+        list[Path],
+        typer.Option("--sessions", help="Analysed simulated sessions, correct and wrong-motion ones (their truth labels the actions): --sessions S [S ...]."),
     ],
+    more: Annotated[list[Path] | None, typer.Argument(help="More sessions (what follows --sessions S).", show_default=False)] = None,
     model: Annotated[Path | None, typer.Option(help="Similarity model (default: settings.score.model).", show_default=False)] = None,
     procedure: ProcedureOpt = None,
     settings: SetOpt = None,
@@ -879,7 +881,7 @@ def eval_score(
     folder = model or (Path(proc.settings.score.model) if proc.settings.score.model else None)
     if folder is None:
         raise AsmcheckError(None, "give --model DIR or set settings.score.model")
-    result = calibrate_threshold(sessions, proc, template, load_model(folder))
+    result = calibrate_threshold([*sessions, *(more or [])], proc, template, load_model(folder))
     typer.echo("| session | action | similarity | truth |")
     typer.echo("|---|---|---|---|")
     for r in result["rows"]:

@@ -220,12 +220,12 @@ def log_scores(rec: rr.RecordingStream, scores: dict, frame_time_ns: np.ndarray)
 
 
 def log_verdict(rec: rr.RecordingStream, report: dict, frame_time_ns: np.ndarray) -> None:
-    """The verdict (``report.json``) and each reason, as text at the last frame set."""
+    """The verdict (``report.json``) with one line per reason, as one text entry at the last frame set."""
     last = len(frame_time_ns) - 1
-    text = [f"VERDICT: {report['verdict'].upper()}"] + [f"  {f['reason']}" for f in report.get("failures", [])]
-    level = ["INFO" if report["verdict"] == "pass" else "ERROR"] + ["WARN"] * (len(text) - 1)
-    frame = np.full(len(text), last, np.int64)
-    rec.send_columns(layout.VERDICT, indexes=_times(frame, frame_time_ns[frame]), columns=rr.TextLog.columns(text=text, level=level))
+    text = "\n".join([f"VERDICT: {report['verdict'].upper()}"] + [f"  {f['reason']}" for f in report.get("failures", [])])
+    level = "INFO" if report["verdict"] == "pass" else "ERROR"
+    frame = np.array([last], np.int64)
+    rec.send_columns(layout.VERDICT, indexes=_times(frame, frame_time_ns[frame]), columns=rr.TextLog.columns(text=[text], level=[level]))
 
 
 def read_events(path: Path) -> list[dict]:

@@ -223,3 +223,28 @@ def test_template_beside_the_session(analysed: Path, tmp_path: Path) -> None:
     np.testing.assert_allclose(got, X[50][np.all(np.isfinite(X[50]), axis=1)], atol=1e-6)
     frames, _ = _column(store, "/template/cams/kinect/image", "VideoFrameReference:timestamp")
     assert frames.min() == 5 and frames.max() <= T - 3
+
+
+def test_scores_and_verdict_are_logged(tmp_path: Path) -> None:
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from review import layout
+    from review.log import log_scores, log_verdict
+
+    rec = rr.RecordingStream("asmcheck_test", recording_id="scores")
+    rec.save(str(tmp_path / "s.rrd"))
+    t = np.arange(50, dtype=np.int64) * 100_000_000
+    scores = {"actions": [
+        {"action": 1, "name": "a", "end_set": 20, "similarity": 0.9, "passed": True, "reason": ""},
+        {"action": 2, "name": "b", "end_set": 40, "similarity": None, "passed": False, "reason": "hand fused in 10% of the action's frame sets (needs 30%)"},
+    ]}  # fmt: skip
+    log_scores(rec, scores, t)
+    log_verdict(rec, {"verdict": "fail", "failures": [{"reason": "action 2 (b): hand fused in 10%"}]}, t)
+    rec.flush()
+    rec.disconnect()
+    store = RrdReader(str(tmp_path / "s.rrd")).stream().collect()
+    sims = store.reader(index="frame", contents=f"/{layout.SCORES}").to_arrow_table()
+    assert sims.column("frame").to_pylist() == [20] and sims.column(f"/{layout.SCORES}:Scalars:scalars").to_pylist() == [[0.9]]
+    verdict = store.reader(index="frame", contents=f"/{layout.VERDICT}").to_arrow_table().column(f"/{layout.VERDICT}:TextLog:text").to_pylist()
+    assert verdict == [["VERDICT: FAIL\n  action 2 (b): hand fused in 10%"]]

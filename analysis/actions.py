@@ -19,13 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.context import StepContext
+from analysis.context import StepContext, read_output_json
 from analysis.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.keypoints3d import read_keypoints3d
 from analysis.stages import OUTPUT as STAGES
 from analysis.stages import TRANSITIONS, read_stages
 from recorder.config import Procedure, WorkArea
-from recorder.errors import SessionError
 
 OUTPUT = "actions.json"
 PALM = [0, 5, 9, 13, 17]
@@ -160,10 +159,4 @@ def run(ctx: StepContext) -> list[str]:
 
 def read_actions(session_path: Path) -> dict:
     """``SESSION/analysis/actions.json`` (``actions``, ``missing``, ``flags``)."""
-    path = Path(session_path) / "analysis" / OUTPUT
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SessionError(path, "missing: analyse the session with stage models first (`asmcheck analyze`)") from None
-    except json.JSONDecodeError as exc:
-        raise SessionError(path, f"not valid JSON ({exc})") from None
+    return read_output_json(session_path, OUTPUT, "analyse the session with stage models first (`asmcheck analyze`)")

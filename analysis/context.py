@@ -70,3 +70,18 @@ class StepContext:
         for tmp in self._staged.values():
             tmp.unlink(missing_ok=True)
         self._staged.clear()
+
+
+def read_output_json(session_path: Path, name: str, missing_hint: str) -> dict:
+    """``SESSION/analysis/<name>`` parsed; a missing or broken file raises :class:`SessionError` naming it."""
+    import json
+
+    from recorder.errors import SessionError
+
+    path = Path(session_path) / "analysis" / name
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SessionError(path, f"missing: {missing_hint}") from None
+    except json.JSONDecodeError as exc:
+        raise SessionError(path, f"not valid JSON ({exc})") from None

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from analysis import actions as actions_step
-from analysis.context import StepContext
+from analysis.context import StepContext, read_output_json
 from analysis.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.keypoints3d import read_keypoints3d
 from analysis.motion_data import Motion
@@ -130,11 +130,7 @@ def run(ctx: StepContext) -> list[str]:
 
 def read_scores(session_path: Path) -> dict:
     """``analysis/scores.json`` of a session."""
-    path = Path(session_path) / "analysis" / OUTPUT
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AsmcheckError(path, "missing: run `asmcheck analyze` with a similarity model and a template") from None
+    return read_output_json(session_path, OUTPUT, "run `asmcheck analyze` with a similarity model and a template")
 
 
 def calibrate_threshold(session_paths: list[Path], procedure: Procedure, template: Template, model: Any) -> dict[str, Any]:

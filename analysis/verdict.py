@@ -17,12 +17,11 @@ import numpy as np
 
 from analysis import actions as actions_step
 from analysis import score as score_step
-from analysis.context import StepContext
+from analysis.context import StepContext, read_output_json
 from analysis.stages import TRANSITIONS
 from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
 from recorder.config import Procedure
-from recorder.errors import AsmcheckError
 
 OUTPUT = "report.json"
 
@@ -114,8 +113,4 @@ def report_lines(report: dict) -> list[str]:
 
 def read_report(session_path: Path) -> dict:
     """``analysis/report.json`` of a session."""
-    path = Path(session_path) / "analysis" / OUTPUT
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AsmcheckError(path, "missing: run `asmcheck analyze` first") from None
+    return read_output_json(session_path, OUTPUT, "run `asmcheck analyze` first")

@@ -29,7 +29,7 @@ from recorder.guidance import Trigger
 from recorder.rig import Rig
 from review import layout
 from review.log import log_procedure, log_rig, log_world
-from review.viewer import LOOPBACK, free_port, has_display, rerun_binary, viewer_env, wait_listening
+from review.viewer import LOOPBACK, free_port, has_display, rerun_binary, stop_process, viewer_env, wait_listening
 
 logger = logging.getLogger(__name__)
 
@@ -56,13 +56,8 @@ class LiveViewer:
 
     def stop(self) -> None:
         """Stop a viewer started here (an existing one is left alone)."""
-        if self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+        if self.process is not None:
+            stop_process(self.process)
         if self.log is not None:
             self.log.close()
 

@@ -94,6 +94,17 @@ def free_port(bind: str = LOOPBACK) -> int:
         return int(s.getsockname()[1])
 
 
+def stop_process(process: subprocess.Popen) -> None:
+    """Terminate a viewer process and wait for it (killed after 10 s)."""
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
 @dataclass
 class Server:
     """A running web-viewer server for one recording."""
@@ -106,13 +117,7 @@ class Server:
 
     def stop(self) -> None:
         """Stop the server (and its ports)."""
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+        stop_process(self.process)
         self.log.close()
 
 

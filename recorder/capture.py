@@ -138,7 +138,6 @@ class StreamStats:
     spec: StreamSpec
     monitor: IntervalMonitor
     queue_high_water: int = 0
-    queue_dropped: int = 0
     last_host_ns: int | None = None
     failed: str | None = None
     seen: int = 0
@@ -369,10 +368,8 @@ class Recorder:
             writer = self._writers[frame.stream]
             if writer.put(frame.image, host, frame.device_time_ns):
                 stats.queue_high_water = max(stats.queue_high_water, writer.queue.qsize())
-            else:
-                stats.queue_dropped += 1
-                if self._session is not None:
-                    self._session.record_drop(frame.stream)
+            elif self._session is not None:
+                self._session.record_drop(frame.stream)
             self._latest[frame.stream] = (host, frame.image)
 
     def _source_failed(self, source: Source, reason: str) -> None:

@@ -450,7 +450,6 @@ class ReplaySource(Source):
         self.colour = next(n for n in self.streams if session.streams[n].spec.kind == "colour")
         ts = session.timestamps(self.colour)
         self.has_device_clock = bool(ts.device_valid.all()) and len(ts) > 0
-        self._start_ref: int = 0
         self._n = session.frame_count(self.colour)
         if self._n == 0:
             raise SourceError(session.path, f"camera {camera!r} has no frames to replay")

@@ -6,7 +6,6 @@ stream) is skipped and said so in the summary. The recording embeds the default 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -162,25 +161,25 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
         summary.logged.append("stages")
     else:
         summary.skipped.append("stages (no stage models)")
-    if (a / actions_step.OUTPUT).exists():
-        log_actions(rec, json.loads((a / actions_step.OUTPUT).read_text(encoding="utf-8")), set_time)
+    acts = actions_step.read_actions(session.path) if (a / actions_step.OUTPUT).exists() else None
+    if acts is not None:
+        log_actions(rec, acts, set_time)
         summary.logged.append("actions")
     else:
         summary.skipped.append("actions (no stages)")
-    if (a / actions_step.OUTPUT).exists():
+    if acts is not None:
         if template is None:
             summary.skipped.append(f"template (none registered under {template_dir(procedure)}, or this session is it)")
         else:
-            acts = json.loads((a / actions_step.OUTPUT).read_text(encoding="utf-8"))["actions"]
-            X, src = align_template(template, acts, T)
+            X, src = align_template(template, acts["actions"], T)
             log_template_hand(rec, X, frame, set_time)
             summary.logged.append("template hand")
             summary.logged += _log_template_videos(rec, template, src, frame, set_time, settings.crf)
     if (a / score_step.OUTPUT).exists():
-        log_scores(rec, json.loads((a / score_step.OUTPUT).read_text(encoding="utf-8")), set_time)
+        log_scores(rec, score_step.read_scores(session.path), set_time)
         summary.logged.append("similarity per action")
     if (a / verdict_step.OUTPUT).exists():
-        log_verdict(rec, json.loads((a / verdict_step.OUTPUT).read_text(encoding="utf-8")), set_time)
+        log_verdict(rec, verdict_step.read_report(session.path), set_time)
         summary.logged.append("verdict")
     else:
         summary.skipped.append("verdict (no similarity model or template)")

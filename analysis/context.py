@@ -30,6 +30,8 @@ class StepContext:
         Callback ``(done, total)``; the CLI draws it as a progress bar.
     hand_model
         Explicit MediaPipe model bundle (``--hand-model``), else it is looked up.
+    workers
+        Processes a step may start (the views of ``keypoints2d``); ``None``: one per CPU.
     """
 
     session: Session
@@ -37,6 +39,7 @@ class StepContext:
     analysis_dir: Path
     progress: Callable[[int, int], None] = _no_progress
     hand_model: Path | None = None
+    workers: int | None = None
     _staged: dict[str, Path] = field(default_factory=dict)
 
     def output(self, name: str) -> Path:

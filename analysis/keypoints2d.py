@@ -18,6 +18,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,11 +27,27 @@ from analysis.hand_model import resolve
 from analysis.hands import assign_slots, match_views
 from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
+from recorder.config import KeypointSettings
 from recorder.rig import reorder_rig
 
 logger = logging.getLogger(__name__)
 
 OUTPUT = "keypoints2d.npz"
+
+
+def landmarker_options(settings: KeypointSettings, model_path: str, max_hands: int | None = None) -> Any:
+    """``HandLandmarkerOptions`` in VIDEO mode from the procedure's keypoint settings."""
+    from mediapipe.tasks.python import BaseOptions
+    from mediapipe.tasks.python.vision import HandLandmarkerOptions, RunningMode
+
+    return HandLandmarkerOptions(
+        base_options=BaseOptions(model_asset_path=model_path),
+        running_mode=RunningMode.VIDEO,
+        num_hands=settings.max_hands if max_hands is None else max_hands,
+        min_hand_detection_confidence=settings.detection_confidence,
+        min_hand_presence_confidence=settings.presence_confidence,
+        min_tracking_confidence=settings.tracking_confidence,
+    )
 
 
 @dataclass
@@ -43,7 +60,7 @@ class StreamKeypoints:
     ms_per_frame: float
 
 
-def detect_stream(session_path: str, stream: str, model_path: str, confidence: float, max_hands: int, log_path: str | None = None) -> StreamKeypoints:
+def detect_stream(session_path: str, stream: str, model_path: str, settings: KeypointSettings, log_path: str | None = None) -> StreamKeypoints:
     """Run the hand landmarker over every frame of one stream (a worker process).
 
     ``log_path``: MediaPipe's C++ runtime logs to file descriptor 2 and ignores Python's logging;
@@ -56,8 +73,7 @@ def detect_stream(session_path: str, stream: str, model_path: str, confidence: f
         os.dup2(fd, 2)
         os.close(fd)
     import mediapipe as mp
-    from mediapipe.tasks.python import BaseOptions
-    from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode
+    from mediapipe.tasks.python.vision import HandLandmarker
 
     from recorder.session import open_session
 
@@ -65,14 +81,10 @@ def detect_stream(session_path: str, stream: str, model_path: str, confidence: f
     spec = session.streams[stream].spec
     ts = session.timestamps(stream).host_time_ns
     n = len(ts)
+    max_hands = settings.max_hands
     px = np.full((n, max_hands, 21, 2), np.nan)
     score = np.full((n, max_hands), np.nan)
-    options = HandLandmarkerOptions(
-        base_options=BaseOptions(model_asset_path=model_path),
-        running_mode=RunningMode.VIDEO,
-        num_hands=max_hands,
-        min_hand_detection_confidence=confidence,
-    )
+    options = landmarker_options(settings, model_path)
     previous = np.full((max_hands, 2), np.nan)  # last wrist per slot
     start = time.perf_counter()
     with HandLandmarker.create_from_options(options) as landmarker:
@@ -100,13 +112,11 @@ def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
     views = [rig.world_camera, *(n for n in rig.names if n != rig.world_camera)]
     streams = {v: next(n for n, i in session.streams.items() if i.spec.kind == "colour" and i.spec.camera == v) for v in views}
     results: dict[str, StreamKeypoints] = {}
-    workers = max(1, min(len(views), os.cpu_count() or 1))
+    workers = max(1, min(len(views), ctx.workers or os.cpu_count() or 1))
     log = str(ctx.analysis_dir / "mediapipe.log")
     # spawn, not fork: forking a process that already runs threads (PyAV, MediaPipe) can deadlock the child
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {
-            pool.submit(detect_stream, str(session.path), streams[v], str(model.path), settings.detection_confidence, settings.max_hands, log): v for v in views
-        }
+        futures = {pool.submit(detect_stream, str(session.path), streams[v], str(model.path), settings, log): v for v in views}
         for done, fut in enumerate(as_completed(futures)):
             results[futures[fut]] = fut.result()
             ctx.progress(done + 1, len(views))
@@ -121,7 +131,10 @@ def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
     px, dropped = match_views(reorder_rig(rig, views), px)
     present = np.all(np.isfinite(px[..., 0]), axis=3)  # (V, T, H)
     ctx.save_npz(OUTPUT, views=np.array(views), px=px, score=score, present=present, dropped=dropped, time_ns=sets.time_ns, model=str(model.path))
-    lines = [f"hand model {model.describe()}, detection confidence {settings.detection_confidence}, {H} hand(s)"]
+    lines = [
+        f"hand model {model.describe()}, confidence: detection {settings.detection_confidence}, presence {settings.presence_confidence},"
+        f" tracking {settings.tracking_confidence}; {H} hand(s)"
+    ]
     for v, view in enumerate(views):
         seen = present[v].any(axis=1)
         lines.append(

@@ -20,6 +20,7 @@ import numpy as np
 from analysis.actions import PALM, in_area
 from analysis.fusion import fuse_points
 from analysis.hand_model import resolve
+from analysis.keypoints2d import landmarker_options
 from analysis.stages import StageFilter, consensus
 from recorder.config import Procedure
 from recorder.guidance import Trigger
@@ -56,8 +57,7 @@ class LiveAnalysis:
     def __init__(
         self, rig: Rig, procedure: Procedure, stage_models: Path | None = None, tap_fps: float = 5.0, fps: float = 30.0, hand_model: Path | None = None
     ) -> None:
-        from mediapipe.tasks.python import BaseOptions
-        from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode
+        from mediapipe.tasks.python.vision import HandLandmarker
 
         self.rig = rig
         self.procedure = procedure
@@ -65,13 +65,7 @@ class LiveAnalysis:
         model = str(resolve(hand_model).path)
         self.landmarkers = {}
         for cam in rig:
-            options = HandLandmarkerOptions(
-                base_options=BaseOptions(model_asset_path=model),
-                running_mode=RunningMode.VIDEO,
-                num_hands=1,
-                min_hand_detection_confidence=settings.keypoints.detection_confidence,
-            )
-            self.landmarkers[cam.name] = HandLandmarker.create_from_options(options)
+            self.landmarkers[cam.name] = HandLandmarker.create_from_options(landmarker_options(settings.keypoints, model, max_hands=1))
         self.models = None
         self.filter = None
         if stage_models is not None:

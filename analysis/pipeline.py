@@ -274,6 +274,7 @@ def run_pipeline(
     overrides: Sequence[str] = (),
     reporter: Reporter | None = None,
     hand_model: str | Path | None = None,
+    workers: int | None = None,
 ) -> list[StepOutcome]:
     """Run the analysis steps of one session in order.
 
@@ -291,6 +292,10 @@ def run_pipeline(
         Procedure file replacing the session's own, and ``KEY=VALUE`` setting overrides.
     reporter
         Progress receiver.
+    hand_model
+        MediaPipe model bundle; ``None`` looks it up.
+    workers
+        Processes a step may start; ``None``: one per CPU.
 
     Returns
     -------
@@ -333,6 +338,7 @@ def run_pipeline(
             session.analysis_dir,
             progress=lambda d, t, s=step: reporter.step_progress(s, d, t),
             hand_model=None if hand_model is None else Path(hand_model),
+            workers=workers,
         )
         t0 = time.perf_counter()
         try:

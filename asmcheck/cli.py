@@ -329,9 +329,12 @@ class _RichReporter:
 
 @app.command()
 def analyze(
-    session: SessionArg,
+    session: Annotated[
+        Path, typer.Argument(help="SESSION folder, or a folder of sessions (every subfolder with a session.json is analysed).", show_default=False)
+    ],
     from_step: Annotated[str | None, typer.Option("--from", help="Rerun this step and every later one.", show_default=False)] = None,
     force: Annotated[bool, typer.Option("--force", help="Rerun every step, even if up to date.")] = False,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Sessions analysed at once, each in its own process (a folder of sessions).")] = 1,
     procedure: ProcedureOpt = None,
     settings: SetOpt = None,
     hand_model: Annotated[
@@ -346,16 +349,22 @@ def analyze(
     similarity to the registered template; needs settings.score.model), verdict (SESSION/analysis/report.json), review
     (everything as one Rerun recording, SESSION/analysis/review.rrd; open it with `asmcheck review SESSION`).
 
-    Exit code: 0 when the verdict is PASS (or no verdict could be given: the reason is printed), 1 when it is FAIL,
-    2 for bad input.
-    """
-    from analysis.pipeline import STEPS, run_pipeline
-    from analysis.verdict import read_report, report_lines
-    from review.build import STEP as REVIEW
+    Given a folder of sessions, analyses each (--jobs at a time, in parallel processes; each session's step log goes to
+    SESSION/analysis/analyze.log), prints one line per session, and a failing session does not stop the others.
 
+    Exit code: 0 when the verdict is PASS (or no verdict could be given: the reason is printed), 1 when it is FAIL,
+    2 for bad input. For a folder: 2 if any session could not be analysed, else 1 if any verdict is FAIL, else 0.
+    """
+    from analysis.pipeline import run_pipeline
+    from analysis.verdict import read_report, report_lines
+    from review.build import ANALYZE_STEPS
+
+    if not (session / "session.json").is_file() and session.is_dir():
+        _analyze_folder(session, jobs=jobs, force=force, from_step=from_step, procedure=procedure, settings=settings, hand_model=hand_model)
+        return
     outcomes = run_pipeline(
         session,
-        steps=(*STEPS, REVIEW),
+        steps=ANALYZE_STEPS,
         from_step=from_step,
         force=force,
         procedure_path=procedure,
@@ -371,6 +380,54 @@ def analyze(
     typer.echo("\n".join(report_lines(report)))
     if report["verdict"] != "pass":
         raise typer.Exit(1)
+
+
+def _analyze_folder(
+    folder: Path, *, jobs: int, force: bool, from_step: str | None, procedure: Path | None, settings: list[str] | None, hand_model: Path | None
+) -> None:
+    """``analyze`` on a folder of sessions: one process per session, ``jobs`` at a time."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from analysis.batch import analyze_sessions, find_sessions
+
+    if from_step is not None:
+        raise AsmcheckError(folder, "--from applies to one SESSION; for a folder of sessions use --force or change the settings")
+    sessions = find_sessions(folder)
+    typer.echo(f"analysing {len(sessions)} sessions in {folder}, {jobs} at a time")
+    progress = Progress(TextColumn("{task.description:<12}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
+    with progress:
+        task = progress.add_task("sessions", total=len(sessions))
+
+        def done(result) -> None:
+            progress.advance(task)
+            progress.console.print(_batch_line(result), highlight=False, markup=False)
+
+        results = analyze_sessions(
+            sessions,
+            jobs=jobs,
+            steps="review.build:ANALYZE_STEPS",
+            procedure_path=procedure,
+            overrides=settings or (),
+            force=force,
+            hand_model=hand_model,
+            on_result=done,
+        )
+    counts = {k: sum(r.status == k for r in results) for k in ("pass", "fail", "no verdict", "error")}
+    typer.echo(f"{len(results)} sessions: " + ", ".join(f"{n} {k}" for k, n in counts.items() if n))
+    if counts["error"]:
+        raise typer.Exit(2)
+    if counts["fail"]:
+        raise typer.Exit(1)
+
+
+def _batch_line(result) -> str:
+    """One session's outcome in a batch, with the verdict's reasons or the error."""
+    head = f"{result.session.name}: {result.status.upper() if result.status in ('pass', 'fail') else result.status} ({result.seconds:.0f} s)"
+    if result.status == "fail":
+        return head + "".join(f"\n    - {r}" for r in result.reasons)
+    if result.detail:
+        return f"{head}: {result.detail}"
+    return head
 
 
 @app.command()

@@ -53,6 +53,8 @@ class KeypointSettings:
 
     detection_confidence: float = _setting(0.9, "minimum hand detection confidence (thesis: 0.9)", min=0.0, max=1.0)
     max_hands: int = _setting(1, "number of hands MediaPipe looks for (thesis: 1)", min=1, max=4)
+    presence_confidence: float = _setting(0.5, "minimum hand presence score of the landmark model (MediaPipe's default: 0.5)", min=0.0, max=1.0)
+    tracking_confidence: float = _setting(0.5, "minimum score to keep tracking a hand instead of detecting it again (MediaPipe default 0.5)", min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from analysis import stages as stages_step
 from analysis import sync as sync_step
 from analysis import verdict as verdict_step
 from analysis.context import StepContext
+from analysis.pipeline import STEPS as PIPELINE_STEPS
 from analysis.pipeline import Step
 from analysis.similarity import resample
 from analysis.sync import read_frame_sets
@@ -287,3 +288,6 @@ STEP = Step(
     settings=lambda proc: {**asdict(proc.settings.review), "rerun": rr.__version__, "template": _template_stamp(proc)},
     run=run,
 )
+
+#: what ``asmcheck analyze`` runs: every analysis step, then the review recording
+ANALYZE_STEPS: tuple[Step, ...] = (*PIPELINE_STEPS, STEP)

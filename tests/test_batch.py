@@ -1,0 +1,68 @@
+"""``analyze DIR --jobs N``: sessions in parallel processes, each failure isolated and reported."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import REPO, needs_hand_model, write_session
+
+from analysis.batch import analyze_sessions, find_sessions
+from recorder.errors import SessionError
+
+
+def _folder(tmp_path: Path) -> Path:
+    root = tmp_path / "sessions"
+    for name in ("a", "b"):
+        write_session(root / name, n_frames=12)
+    bad = write_session(root / "c-bad", n_frames=12)
+    (bad / "session.json").write_text('{"schema_version": 1, "sta')
+    (root / "notes").mkdir()  # not a session: ignored
+    return root
+
+
+def test_find_sessions(tmp_path: Path) -> None:
+    root = _folder(tmp_path)
+    assert [p.name for p in find_sessions(root)] == ["a", "b", "c-bad"]
+    with pytest.raises(SessionError, match="neither a SESSION"):
+        find_sessions(root / "notes")
+
+
+@needs_hand_model
+def test_batch_isolates_a_broken_session(tmp_path: Path) -> None:
+    root = _folder(tmp_path)
+    seen = []
+    results = analyze_sessions(find_sessions(root), jobs=2, on_result=seen.append)
+    assert sorted(r.session.name for r in seen) == ["a", "b", "c-bad"]
+    by = {r.session.name: r for r in results}
+    assert [r.session.name for r in results] == ["a", "b", "c-bad"]
+    for name in ("a", "b"):
+        assert by[name].status == "no verdict", by[name]
+        assert by[name].detail == "needs the stages step"
+        assert (root / name / "analysis" / "keypoints3d.parquet").exists()
+        assert "keypoints2d: done" in by[name].log.read_text()
+    assert by["c-bad"].status == "error"
+    assert "session.json" in by["c-bad"].detail and "corrupt JSON" in by["c-bad"].detail
+    # up to date now: a second run skips every step
+    again = analyze_sessions(find_sessions(root)[:1])
+    assert again[0].status == "no verdict"
+    assert "keypoints2d: skipped (up to date)" in again[0].log.read_text()
+
+
+@needs_hand_model
+def test_cli_folder_exit_code_and_lines(tmp_path: Path) -> None:
+    root = _folder(tmp_path)
+    env = {**os.environ, "COLUMNS": "200"}
+    result = subprocess.run(
+        [sys.executable, "-m", "asmcheck", "analyze", str(root), "--jobs", "2"], capture_output=True, text=True, cwd=REPO, env=env, timeout=300
+    )
+    assert result.returncode == 2, result.stdout + result.stderr
+    out = result.stdout
+    assert "analysing 3 sessions" in out
+    assert "c-bad: error" in out and "corrupt JSON" in out
+    assert "a: no verdict" in out and "b: no verdict" in out
+    assert "3 sessions: 2 no verdict, 1 error" in out
+    assert (root / "a" / "analysis" / "review.rrd").exists()

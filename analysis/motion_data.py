@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from recorder.config import Procedure
 from recorder.errors import AsmcheckError
 
 logger = logging.getLogger(__name__)
@@ -109,12 +110,98 @@ def load_fpha(root: Path, subjects: list[str] | None = None) -> list[Motion]:
     return out
 
 
-def parse_data_spec(spec: str) -> tuple[str, Path]:
-    """``fpha:DIR`` or ``sessions:DIR`` -> (kind, path)."""
-    kind, sep, path = spec.partition(":")
-    if not sep or kind not in ("fpha", "sessions") or not path:
-        raise AsmcheckError(None, f"--data {spec!r}: expected fpha:DIR or sessions:DIR")
-    return kind, Path(path)
+def parse_data_spec(spec: str) -> tuple[str, str]:
+    """``fpha:DIR``, ``sessions:DIR`` or ``sim:N`` -> (kind, the folder or the count)."""
+    kind, sep, value = spec.partition(":")
+    if not sep or kind not in ("fpha", "sessions", "sim") or not value:
+        raise AsmcheckError(None, f"--data {spec!r}: expected fpha:DIR, sessions:DIR or sim:N")
+    if kind == "sim" and not (value.isdigit() and int(value) >= 2):
+        raise AsmcheckError(None, f"--data {spec!r}: sim:N takes a number of simulated sessions, at least 2")
+    return kind, value
+
+
+def load_data(spec: str) -> list[Motion]:
+    """The motions of one ``--data`` spec (see :func:`parse_data_spec`)."""
+    kind, value = parse_data_spec(spec)
+    if kind == "fpha":
+        return load_fpha(Path(value))
+    if kind == "sessions":
+        return load_sessions(Path(value))
+    return simulated_motions(int(value))
+
+
+@dataclass(frozen=True)
+class SimulatedNoise:
+    """How simulated true motions are made to look like fused MediaPipe keypoints.
+
+    Attributes
+    ----------
+    joint_mm
+        Per frame and joint, Gaussian (the landmark jitter).
+    bias_mm
+        Per action and joint, constant (a landmark placed consistently off on this hand and view).
+    wrist_mm
+        Per frame, on the whole hand (the fused wrist position's jitter).
+    drop
+        Share of frames without a fused hand (left out, as the score step leaves them out), in bursts.
+    cut_s
+        Jitter of the action's start and end (where the analysis cuts it), seconds.
+    """
+
+    joint_mm: float = 12.0
+    bias_mm: float = 8.0
+    wrist_mm: float = 6.0
+    drop: float = 0.2
+    cut_s: float = 0.3
+
+
+def simulated_motions(
+    n_sessions: int, seed: int = 0, fps: float = 10.0, wrong_share: float = 0.5, noise: SimulatedNoise | None = None, procedure: Procedure | None = None
+) -> list[Motion]:
+    """Actions of ``n_sessions`` simulated sessions straight from the simulator's motion model (nothing is rendered).
+
+    Session ``i`` has operator ``i`` (hand shape, speed, style) and, with probability
+    ``wrong_share``, one action done with the wrong motion (labelled ``<id>-wrong-motion``, as
+    :func:`load_sessions` does). Each action is cut as the analysis cuts it (with jitter), sampled at
+    ``fps`` and perturbed by ``noise`` (default :class:`SimulatedNoise`); labels are the action ids,
+    subjects the session names.
+    """
+    from recorder.config import load_procedure
+    from recorder.sim.motion import OperatorStyle, action_windows, build_timeline, hand_joints
+    from recorder.sim.scene import Station
+
+    procedure = load_procedure() if procedure is None else procedure
+    noise = SimulatedNoise() if noise is None else noise
+    rng = np.random.default_rng([seed, 101])
+    out: list[Motion] = []
+    for i in range(n_sessions):
+        deviation = "wrong-motion" if rng.random() < wrong_share else "none"
+        station = Station.build(procedure, np.random.default_rng([seed, i, 2]))
+        timeline = build_timeline(procedure, station, OperatorStyle.sample(i), deviation, np.random.default_rng([seed, i, 3]))
+        wrong = {str(d["action"]) for d in timeline.deviations if d["mode"] == "wrong-motion"}
+        for action, _, start, end in action_windows(timeline, lead_s=0.4, lag_s=1.0):
+            start = max(0.0, start + rng.uniform(-noise.cut_s, noise.cut_s))
+            end = min(timeline.duration, end + rng.uniform(-noise.cut_s, noise.cut_s))
+            t = np.arange(start, end, 1.0 / fps)
+            X = hand_joints(timeline, t)
+            X = X + rng.normal(0, noise.joint_mm / 1000, X.shape) + rng.normal(0, noise.bias_mm / 1000, (1, 21, 3))
+            X = X + rng.normal(0, noise.wrist_mm / 1000, (len(X), 1, 3))
+            keep = _burst_mask(len(X), noise.drop, rng)
+            label = f"{action}-wrong-motion" if str(action) in wrong else str(action)
+            out.append(Motion(X[keep], label, f"sim{i:03d}", f"sim:{seed}/{i}#action{action}"))
+    return out
+
+
+def _burst_mask(n: int, drop: float, rng: np.random.Generator) -> np.ndarray:
+    """``(n,)`` bool: frames kept, about ``drop`` of them removed in bursts of 1-5 frames (at least 2 kept)."""
+    keep = np.ones(n, bool)
+    target = round(drop * n)
+    while (~keep).sum() < target and keep.sum() > 2:
+        i = int(rng.integers(n))
+        keep[i : i + int(rng.integers(1, 6))] = False
+    if keep.sum() < 2:
+        keep[:2] = True
+    return keep
 
 
 def session_actions(session_path: Path) -> list[Motion]:

@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 
 from analysis.motion_data import Motion
 from analysis.similarity import Normalisation, batch_features, best_threshold, draw_pairs, dtw_distance, pair_metrics
-from analysis.similarity_model import THESIS_CONFIG, ModelConfig, score_pairs, train
+from analysis.similarity_model import THESIS_CONFIG, ModelConfig, TrainResult, score_pairs, train
 
 DTW_NORMALISATION = Normalisation(frame="wrist", scale=True, rotate=False, length="resample", frames=32)  # wrist-centred, scale-normalised
 
@@ -142,3 +143,36 @@ def table_lines(result: dict) -> list[str]:
 def with_epochs(config: ModelConfig, epochs: int | None) -> ModelConfig:
     """The configuration with another number of epochs (``None``: unchanged)."""
     return config if epochs is None else dataclasses.replace(config, epochs=epochs)
+
+
+def train_and_save(
+    motions: Sequence[Motion],
+    out: Path,
+    config: ModelConfig,
+    data: Sequence[str],
+    seed: int = 0,
+    device: str = "cpu",
+    init: dict | None = None,
+    init_source: str | None = None,
+    progress: Callable[[int, int, dict], None] | None = None,
+) -> TrainResult:
+    """Train on ``motions`` (15% of the sequences per action validate and choose the threshold) and save the model to ``out``.
+
+    ``data`` names where the motions came from (recorded in ``model.json``), ``init`` is a state
+    dict to fine-tune from (``init_source`` names it). Returns the training result.
+    """
+    from analysis.similarity_model import save_model
+
+    train_m, val_m = split_sequences(motions, 0.15, seed)
+    val_pairs = draw_pairs([m.action for m in val_m], min(2000, 20 * len(val_m)), np.random.default_rng(seed + 1))
+    result = train(train_m, val_m, config, seed, device, progress=progress, val_pairs=val_pairs, init=init)
+    extra = {
+        "data": list(data),
+        "subjects": sorted({m.subject for m in motions}),
+        "train_sequences": len(train_m),
+        "val_sequences": len(val_m),
+        "dtw_threshold": best_threshold(dtw_scores(val_m, val_pairs), val_pairs[:, 2]),
+        "init": init_source,
+    }
+    save_model(out, result, extra)
+    return result

@@ -114,3 +114,41 @@ def report_lines(report: dict) -> list[str]:
 def read_report(session_path: Path) -> dict:
     """``analysis/report.json`` of a session."""
     return read_output_json(session_path, OUTPUT, "run `asmcheck analyze` first")
+
+
+def explains(deviation: dict, failure: dict) -> bool:
+    """Whether a verdict ``failure`` is the one a simulator ``deviation`` (``truth.json``) should cause.
+
+    skip-stage (action k never done): a stage jump, stage never reached, or an action check on k or
+    a later action (every later part is fetched one action early, the last one never completes); swap-order (k and k+1): an action check on k or k+1;
+    rework (action k redone): a backward stage step, or action k repeated; wrong-motion (action k):
+    action k's similarity; incomplete: the last stage never reached or the last action never completed.
+    """
+    mode, k = deviation.get("mode"), int(deviation.get("action", 0))
+    kind, reason = failure.get("kind"), failure.get("reason", "")
+    action = failure.get("action")
+    if mode == "skip-stage":
+        return (kind == "stage" and ("jumped" in reason or "never reached" in reason)) or (kind == "action" and action is not None and action >= k)
+    if mode == "swap-order":
+        return kind == "action" and action in (k, k + 1)
+    if mode == "rework":
+        return (kind == "stage" and "went back" in reason) or (kind == "action" and action == k and "repeated" in reason)
+    if mode == "wrong-motion":
+        return kind == "similarity" and action == k
+    if mode == "incomplete":
+        return (kind == "stage" and "never reached" in reason) or (kind == "action" and action == k and "never completed" in reason)
+    return False
+
+
+def check_against_truth(report: dict, deviations: list[dict]) -> dict[str, Any]:
+    """Compare a verdict with the simulator's truth: ``{"expected", "verdict", "matches", "explained", "unexplained"}``.
+
+    A correct session (no deviation) matches when it passes; a deviating one when it fails with at
+    least one reason its deviation explains (:func:`explains`). ``unexplained`` lists the reasons no
+    deviation explains (false alarms next to the right reason, or instead of it).
+    """
+    expected = "fail" if deviations else "pass"
+    explained = [f["reason"] for f in report["failures"] if any(explains(d, f) for d in deviations)]
+    unexplained = [f["reason"] for f in report["failures"] if f["reason"] not in explained]
+    matches = report["verdict"] == expected and (not deviations or bool(explained))
+    return {"expected": expected, "verdict": report["verdict"], "matches": matches, "explained": explained, "unexplained": unexplained}

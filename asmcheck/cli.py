@@ -137,6 +137,37 @@ def info(
 
 
 @app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Folder for the demo's sessions, models and templates (kept and reused by a later run).")] = Path("out/demo"),
+    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Sessions simulated and analysed at once.")] = 2,
+) -> None:
+    """The main job on the embedded default: simulate a station's sessions, train the models, register a template, analyse
+    and judge every test session, and compare each verdict with the simulator's truth.
+
+    Sessions: two correct ones train the stage models, a correct one becomes the template, and six test sessions (one correct,
+    one each with skip-stage, swap-order, rework, wrong-motion and incomplete) are analysed with `asmcheck analyze`'s steps.
+    The similarity model learns from the simulator's motion model (nothing rendered). Each test session's Rerun recording is
+    OUT/<session>/analysis/review.rrd (`asmcheck review OUT/<session>`). Exit code 0 when it ran to the end.
+    """
+    from asmcheck.demo import DemoConfig, run_demo
+
+    result = run_demo(out, DemoConfig(jobs=jobs), say=typer.echo, on_session=lambda r: typer.echo(f"  analysed {r.session.name}: {r.status}"))
+    typer.echo("")
+    typer.echo(f"{'session':<20} {'truth':<8} {'verdict':<10} {'matches':<8} reasons")
+    for row in result.rows:
+        c = row["check"]
+        reasons = c["explained"] + [f"(not explained by the truth) {u}" for u in c["unexplained"]]
+        detail = row["result"].detail if row["result"].status not in ("pass", "fail") else ""
+        typer.echo(f"{row['session']:<20} {c['expected'].upper():<8} {c['verdict'].upper():<10} {'yes' if c['matches'] else 'NO':<8} {detail}")
+        typer.echo(f"    truth: {row['truth']}")
+        for r in reasons:
+            typer.echo(f"    - {r}")
+        typer.echo(f"    review: {row['rrd']}")
+    typer.echo(f"verdicts matching the simulator's truth: {result.matching}/{len(result.rows)}; demo took {result.seconds / 60:.1f} min")
+    typer.echo(f"open one in the viewer: asmcheck review {result.rows[0]['rrd'].parent.parent} (or --serve for the web viewer)")
+
+
+@app.command()
 def record(
     session: Annotated[Path, typer.Argument(help="New SESSION folder to record into (must not exist or be empty).", show_default=False)],
     source: Annotated[
@@ -815,13 +846,9 @@ SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of traini
 
 
 def _load_motions(specs: list[str]):
-    from analysis.motion_data import load_fpha, load_sessions, parse_data_spec
+    from analysis.motion_data import load_data
 
-    motions = []
-    for spec in specs:
-        kind, path = parse_data_spec(spec)
-        motions += load_fpha(path) if kind == "fpha" else load_sessions(path)
-    return motions
+    return [m for spec in specs for m in load_data(spec)]
 
 
 def _similarity_config(name: str, epochs: int | None):
@@ -864,11 +891,7 @@ def train_similarity(
     Data: fpha:DIR (FPHA's Hand_pose_annotation_v1), or sessions:DIR (analysed sessions; actions the simulator's truth marks as
     done with the wrong motion are their own class). Fine-tuning an FPHA model on session data: --init MODEL_DIR.
     """
-    import numpy as np
-
-    from analysis.similarity import best_threshold, draw_pairs
-    from analysis.similarity_eval import dtw_scores, split_sequences
-    from analysis.similarity_model import save_model, train
+    from analysis.similarity_eval import train_and_save
 
     if out.exists() and any(out.iterdir()):
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
@@ -885,30 +908,19 @@ def train_similarity(
         start = base.network.state_dict()
     else:
         cfg = _similarity_config(config or "default", epochs)
-    train_m, val_m = split_sequences(motions, 0.15, seed)
-    val_pairs = draw_pairs([m.action for m in val_m], min(2000, 20 * len(val_m)), np.random.default_rng(seed + 1))
     with _progress_bar("train") as bar:
         task = bar.add_task("train similarity", total=cfg.epochs)
-        result = train(
-            train_m,
-            val_m,
+        result = train_and_save(
+            motions,
+            out,
             cfg,
+            data,
             seed,
             device,
-            progress=lambda e, n, h: bar.update(task, completed=e, description=f"val acc {h['val_accuracy']:.3f}"),
-            val_pairs=val_pairs,
             init=start,
+            init_source=None if init is None else str(init),
+            progress=lambda e, n, h: bar.update(task, completed=e, description=f"val acc {h['val_accuracy']:.3f}"),
         )
-    dtw_th = best_threshold(dtw_scores(val_m, val_pairs), val_pairs[:, 2])
-    extra = {
-        "data": data,
-        "subjects": sorted({m.subject for m in motions}),
-        "train_sequences": len(train_m),
-        "val_sequences": len(val_m),
-        "dtw_threshold": dtw_th,
-        "init": None if init is None else str(init),
-    }
-    save_model(out, result, extra)
     typer.echo(f"validation: accuracy {result.val['accuracy']:.3f}, ROC-AUC {result.val['auc']:.3f} at threshold {result.threshold:.3f}")
     typer.echo(f"trained in {result.seconds:.0f} s ({result.step_ms:.0f} ms per step of {cfg.batch} pairs); wrote {out}")
 
@@ -1025,6 +1037,44 @@ def bench_fusion(
 
     for line in fusion_lines(fusion_benchmark(session, noise_px, missing, seed, mediapipe)):
         typer.echo(line)
+
+
+@bench_app.command("pipeline")
+def bench_pipeline(
+    session: Annotated[
+        Path | None,
+        typer.Option(help="SESSION to analyse (it is not modified). Default: simulate 60 s at full size first (about 10 minutes here).", show_default=False),
+    ] = None,
+    duration: Annotated[float, typer.Option(help="Seconds to simulate when no --session is given.")] = 60.0,
+    workdir: Annotated[Path | None, typer.Option(help="Scratch folder (default: the system temp folder).", show_default=False)] = None,
+    procedure: ProcedureOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """Every analyze step from scratch: seconds, frame sets per second and the real-time factor per step and in total, and the
+    peak memory of the process tree; the defaults (views in parallel) against the views one after another, and, when
+    settings.stages.models is set, against the stage models on every frame set instead of settings.stages.every. Set the
+    models with --set (settings.stages.models, settings.score.model, templates.dir) to time the whole pipeline."""
+    import tempfile
+
+    from analysis.bench import PipelineVariant, pipeline_benchmark, pipeline_lines
+    from analysis.pipeline import load_session_procedure
+    from recorder.session import open_session
+    from review.build import ANALYZE_STEPS
+
+    overrides = tuple(settings or ())
+    with tempfile.TemporaryDirectory(prefix="asmcheck-bench-", dir=workdir) as tmp:
+        if session is None:
+            from recorder.sim.station import SimOptions, simulate_session
+
+            typer.echo(f"simulating {duration:.0f} s at full size ...")
+            session = simulate_session(Path(tmp) / "session", SimOptions(seed=0, duration_s=duration)).path
+        proc = load_session_procedure(open_session(session), procedure, overrides)
+        variants = [PipelineVariant("defaults", overrides), PipelineVariant("views one after another", overrides, workers=1)]
+        if proc.settings.stages.models and proc.settings.stages.every != 1:
+            variants.append(PipelineVariant("stage models every frame set", (*overrides, "settings.stages.every=1")))
+        result = pipeline_benchmark(session, list(ANALYZE_STEPS), variants, procedure_path=procedure, workdir=Path(tmp), progress=typer.echo)
+        for line in pipeline_lines(result):
+            typer.echo(line)
 
 
 @bench_app.command("stages")

@@ -151,3 +151,35 @@ def test_train_and_eval_similarity_commands(tmp_path: Path) -> None:
     assert r.stdout.splitlines()[-1].startswith("similarity: ") and "DTW baseline" in r.stdout
     r = asm("eval", "similarity", "--data", f"fpha:{tmp_path / 'nowhere'}")
     assert r.returncode == 2 and "not a folder" in r.stderr
+
+
+def test_simulated_motions_follow_the_simulator_truth() -> None:
+    """sim:N motions: one per executed action, cut around grasp..release, noisy, wrong-motion actions labelled apart."""
+    from analysis.motion_data import SimulatedNoise, load_data, parse_data_spec, simulated_motions
+    from recorder.config import load_procedure
+    from recorder.sim.motion import OperatorStyle, action_windows, build_timeline, hand_joints
+    from recorder.sim.scene import Station
+
+    procedure = load_procedure()
+    motions = simulated_motions(12, seed=3)
+    labels = {m.action for m in motions}
+    assert {"1", "2", "3", "4", "5"} <= labels and any(lab.endswith("-wrong-motion") for lab in labels)
+    assert len({m.subject for m in motions}) == 12
+    for m in motions:
+        assert m.joints.ndim == 3 and m.joints.shape[1:] == (21, 3) and len(m.joints) >= 2 and np.all(np.isfinite(m.joints))
+    # deterministic for a seed, different for another
+    again = simulated_motions(12, seed=3)
+    assert all(np.array_equal(a.joints, b.joints) for a, b in zip(motions, again))
+    assert not np.array_equal(simulated_motions(12, seed=4)[0].joints, motions[0].joints)
+    # without noise and drops, the motion is the simulator's true hand over the action's window
+    clean = simulated_motions(2, seed=3, noise=SimulatedNoise(joint_mm=0, bias_mm=0, wrist_mm=0, drop=0, cut_s=0), wrong_share=0.0)
+    station = Station.build(procedure, np.random.default_rng([3, 0, 2]))
+    timeline = build_timeline(procedure, station, OperatorStyle.sample(0), "none", np.random.default_rng([3, 0, 3]))
+    action, _, start, end = action_windows(timeline, lead_s=0.4, lag_s=1.0)[0]
+    assert clean[0].action == str(action) == "1"
+    np.testing.assert_allclose(clean[0].joints, hand_joints(timeline, np.arange(start, end, 0.1)))
+    assert len(load_data("sim:2")) == 10
+    assert parse_data_spec("sim:300") == ("sim", "300")
+    for bad in ("sim:x", "sim:1", "simulated:3"):
+        with pytest.raises(AsmcheckError, match="--data"):
+            parse_data_spec(bad)

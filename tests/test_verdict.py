@@ -12,7 +12,7 @@ from test_similarity import _motion
 from analysis.actions import segment_actions
 from analysis.score import score_actions
 from analysis.templates import Template
-from analysis.verdict import decide, report_lines
+from analysis.verdict import check_against_truth, decide, report_lines
 from recorder.config import load_procedure
 
 PROC = load_procedure()
@@ -87,6 +87,11 @@ def test_skip_stage_fails_naming_the_action() -> None:
     assert report["verdict"] == "fail"
     assert any("action 3" in r and "hand went to area 4" in r and "before area 3" in r for r in reasons), reasons
     assert any("stage 6 never reached" in r for r in reasons)
+    check = check_against_truth(report, [{"mode": "skip-stage", "action": 3}])
+    assert check["matches"] and check["unexplained"] == [], check
+    # the same failures do not explain another deviation
+    wrong = check_against_truth(report, [{"mode": "wrong-motion", "action": 3}])
+    assert not wrong["matches"] and wrong["explained"] == [] and len(wrong["unexplained"]) == len(reasons)
 
 
 def test_swap_order_fails_naming_the_actions() -> None:
@@ -101,6 +106,7 @@ def test_swap_order_fails_naming_the_actions() -> None:
     assert reasons == ["action 2 (insert shaft): hand went to area 3 (action 3's part) before area 2"] or any(
         "action 2" in r and "area 3" in r for r in reasons
     ), reasons
+    assert check_against_truth(report, [{"mode": "swap-order", "action": 2}])["matches"]
 
 
 def test_rework_fails_with_the_backward_step() -> None:
@@ -112,6 +118,7 @@ def test_rework_fails_with_the_backward_step() -> None:
     assert report["verdict"] == "fail"
     assert "stage went back 3 -> 2 at 10.0 s (rework)" in reasons
     assert any("action 2" in r and "repeated" in r for r in reasons)
+    assert check_against_truth(report, [{"mode": "rework", "action": 2}])["matches"]
 
 
 def test_wrong_motion_fails_on_similarity() -> None:
@@ -120,6 +127,13 @@ def test_wrong_motion_fails_on_similarity() -> None:
     assert report["verdict"] == "fail"
     assert [f["reason"] for f in report["failures"]] == ["action 4 (place cover): similarity 0.20 to the template is below the threshold 0.5"]
     assert [a["passed"] for a in report["actions"]] == [True, True, True, False, True]
+    assert check_against_truth(report, [{"mode": "wrong-motion", "action": 4}])["matches"]
+    assert not check_against_truth(report, [{"mode": "wrong-motion", "action": 2}])["matches"]
+    # a correct session that fails does not match its truth; one that passes does
+    assert check_against_truth(report, [])["expected"] == "pass" and not check_against_truth(report, [])["matches"]
+    passing = decide(PROC, forward(ENDS), acts, scores_for(acts), TIME_S)
+    assert check_against_truth(passing, [])["matches"]
+    assert not check_against_truth(passing, [{"mode": "wrong-motion", "action": 4}])["matches"]
 
 
 def test_incomplete_fails_with_the_missing_stage_and_action() -> None:
@@ -129,6 +143,7 @@ def test_incomplete_fails_with_the_missing_stage_and_action() -> None:
     reasons = [f["reason"] for f in report["failures"]]
     assert report["verdict"] == "fail"
     assert "the assembly ended at stage 5 of 6: stage 6 never reached" in reasons and "action 5 never completed" in reasons
+    assert check_against_truth(report, [{"mode": "incomplete", "action": 5}])["matches"]
 
 
 def test_stage_jump_is_a_skip() -> None:

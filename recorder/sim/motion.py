@@ -368,3 +368,25 @@ def build_timeline(
             raise ValueError(f"--duration {duration_s:g} s is too short: this procedure takes the operator about {natural:.1f} s (at most 2x faster)")
         timeline = Timeline(station, style, segs, grip_local, devs)
     return timeline
+
+
+def action_windows(timeline: Timeline, lead_s: float, lag_s: float) -> list[tuple[int, str, float, float]]:
+    """Each executed action as ``(action id, kind, start s, end s)``: from ``lead_s`` before its grasp
+    to ``lag_s`` after its release, as the analysis cuts actions (the hand at the part, until the
+    stage change is confirmed). Repeated actions (rework) give one window per execution."""
+    out = []
+    for i, seg in enumerate(timeline.segments):
+        if seg.phase != "grasp":
+            continue
+        j = next((k for k in range(i, len(timeline.segments)) if timeline.segments[k].phase == "release"), None)
+        if j is None:  # incomplete: never released
+            continue
+        start = max(0.0, float(timeline.starts[i]) - lead_s)
+        end = min(timeline.duration, float(timeline.starts[j + 1]) + lag_s)
+        out.append((seg.action, seg.kind, start, end))
+    return out
+
+
+def hand_joints(timeline: Timeline, times_s: np.ndarray) -> np.ndarray:
+    """``(T, 21, 3)`` true world joints (metres) at ``times_s``."""
+    return np.stack([timeline.hand(float(t))[2] for t in times_s])

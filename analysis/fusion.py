@@ -11,7 +11,9 @@ focal lengths) and the second the Kinect depth residual in **millimetres** (``z_
 depth in the Kinect colour frame, ``d_k`` the measured depth plus the surface-to-centre offset).
 So lambda = 0.2 (the thesis value) weighs 1 mm of depth disagreement like 0.2 px of reprojection.
 A view whose reprojection error exceeds ``outlier_px`` is dropped (and recorded) while at least two
-views remain. One view plus valid depth: back-projection. Otherwise NaN, with the reason.
+views remain; a point whose remaining views still miss it by more than ``disagree_px`` (two views
+that saw different things: one of them found the wrong hand or mislabelled a joint) is rejected.
+One view plus valid depth: back-projection. Otherwise NaN, with the reason.
 
 Everything is one batched computation over all points: no Python loop over points.
 """
@@ -25,8 +27,8 @@ import numpy as np
 from recorder.arrays import check_shape
 from recorder.rig import Rig, undistort_points
 
-REASONS = ("ok", "one view + depth", "too few views", "solver diverged")
-OK, ONE_VIEW_DEPTH, TOO_FEW, DIVERGED = range(4)
+REASONS = ("ok", "one view + depth", "too few views", "solver diverged", "views disagree")
+OK, ONE_VIEW_DEPTH, TOO_FEW, DIVERGED, DISAGREE = range(5)
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,7 @@ class FusionOptions:
     use_depth: bool = True
     refine: bool = True  # Levenberg-Marquardt after DLT
     outlier_px: float = 15.0
+    disagree_px: float = 25.0  # a point whose views still miss it by more than this (worst view) is rejected
     iterations: int = 5
     depth_offset_mm: float = 8.0  # skin surface to joint centre, added to the measured depth
     depth_gate_mm: float = 20.0  # depth farther than this from the views' own solution is an outlier (edge, background)
@@ -245,6 +248,10 @@ def fuse_points(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options: 
     reason[bad] = DIVERGED
     X[bad] = np.nan
     err = _view_errors(X, Rt, focal, xy, mask)
+    disagree = (n_views >= 2) & ~bad & (np.nanmax(np.where(mask, err, -1.0), axis=1) > options.disagree_px)
+    reason[disagree] = DISAGREE
+    X[disagree] = np.nan
+    bad |= disagree
     sq = np.where(mask, err**2, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         reproj = np.sqrt(sq.sum(axis=1) / n_views)

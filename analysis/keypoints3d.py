@@ -117,7 +117,11 @@ def run_fusion(ctx: StepContext) -> list[str]:
     rig = reorder_rig(ctx.session.rig(), views)
     s = ctx.procedure.settings
     options = FusionOptions(
-        depth_weight=s.fusion.depth_weight, outlier_px=s.fusion.outlier_px, depth_offset_mm=s.depth.surface_offset_mm, use_depth=bool(np.isfinite(depth).any())
+        depth_weight=s.fusion.depth_weight,
+        outlier_px=s.fusion.outlier_px,
+        disagree_px=s.fusion.disagree_px,
+        depth_offset_mm=s.depth.surface_offset_mm,
+        use_depth=bool(np.isfinite(depth).any()),
     )
     fused = fuse_session(rig, kp["px"], depth, options)
     ctx.progress(1, 1)

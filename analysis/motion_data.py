@@ -132,27 +132,66 @@ def load_data(spec: str) -> list[Motion]:
 
 @dataclass(frozen=True)
 class SimulatedNoise:
-    """How simulated true motions are made to look like fused MediaPipe keypoints.
+    """How simulated true motions are made to look like fused MediaPipe keypoints of rendered sessions.
+
+    The defaults follow the errors of fused, smoothed keypoints against the simulator's truth on
+    analysed sessions (README): the wrist off by about 20 mm (median), correlated over about three
+    frame sets, with bursts of 5-20 cm; the joints relative to the wrist off by about 25-40 mm;
+    gaps without a hand of up to 10 frame sets.
 
     Attributes
     ----------
-    joint_mm
-        Per frame and joint, Gaussian (the landmark jitter).
-    bias_mm
-        Per action and joint, constant (a landmark placed consistently off on this hand and view).
     wrist_mm
-        Per frame, on the whole hand (the fused wrist position's jitter).
-    drop
-        Share of frames without a fused hand (left out, as the score step leaves them out), in bursts.
+        Per frame and axis, on the whole hand, smoothed over ``corr_frames`` (the fused wrist's error).
+    joint_mm
+        Per frame, joint and axis, smoothed over ``corr_frames`` (the landmarks' error on the hand's shape).
+    bias_mm
+        Per action, joint and axis, constant (a landmark placed consistently off on this hand).
+    burst_rate
+        Bursts of a gross error per frame: the whole hand off by ``burst_mm`` (per axis) for 3-8 frames.
+    burst_mm
+        Size of a burst, per axis.
+    gap_rate
+        Gaps without a fused hand per frame (NaN frames, 2-10 long).
+    corr_frames
+        Correlation length of the per-frame errors (a moving average over this many frames).
     cut_s
         Jitter of the action's start and end (where the analysis cuts it), seconds.
     """
 
-    joint_mm: float = 12.0
-    bias_mm: float = 8.0
-    wrist_mm: float = 6.0
-    drop: float = 0.2
+    wrist_mm: float = 15.0
+    joint_mm: float = 15.0
+    bias_mm: float = 10.0
+    burst_rate: float = 0.03
+    burst_mm: float = 60.0
+    gap_rate: float = 0.03
+    corr_frames: int = 3
     cut_s: float = 0.3
+
+
+def _correlated(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, frames: int) -> np.ndarray:
+    """Gaussian noise ``shape`` (time first) with standard deviation ``sigma``, moving-averaged over ``frames`` along time."""
+    if frames <= 1:
+        return rng.normal(0, sigma, shape)
+    raw = rng.normal(0, sigma * np.sqrt(frames), (shape[0] + frames - 1, *shape[1:]))
+    c = np.cumsum(raw, axis=0)
+    c = np.concatenate([np.zeros((1, *shape[1:])), c], axis=0)
+    return (c[frames:] - c[:-frames]) / frames
+
+
+def add_fusion_noise(X: np.ndarray, noise: SimulatedNoise, rng: np.random.Generator) -> np.ndarray:
+    """``(T, 21, 3)`` true joints (metres) with errors like fused keypoints' (:class:`SimulatedNoise`); gap frames are NaN."""
+    T = len(X)
+    out = X + _correlated(rng, (T, 1, 3), noise.wrist_mm / 1000, noise.corr_frames)
+    out = out + _correlated(rng, (T, 21, 3), noise.joint_mm / 1000, noise.corr_frames) + rng.normal(0, noise.bias_mm / 1000, (1, 21, 3))
+    for _ in range(rng.poisson(noise.burst_rate * T)):
+        i, n = int(rng.integers(T)), int(rng.integers(3, 9))
+        ramp = np.sin(np.linspace(0, np.pi, n))[: T - i, None, None]
+        out[i : i + n] += ramp * rng.normal(0, noise.burst_mm / 1000, (1, 1, 3))
+    for _ in range(rng.poisson(noise.gap_rate * T)):
+        i = int(rng.integers(1, max(2, T - 1)))
+        out[i : min(T - 1, i + int(rng.integers(2, 11)))] = np.nan  # never the first or last frame: the span stays the action's
+    return out
 
 
 def simulated_motions(
@@ -163,8 +202,8 @@ def simulated_motions(
     Session ``i`` has operator ``i`` (hand shape, speed, style) and, with probability
     ``wrong_share``, one action done with the wrong motion (labelled ``<id>-wrong-motion``, as
     :func:`load_sessions` does). Each action is cut as the analysis cuts it (with jitter), sampled at
-    ``fps`` and perturbed by ``noise`` (default :class:`SimulatedNoise`); labels are the action ids,
-    subjects the session names.
+    ``fps`` and perturbed by ``noise`` (default :class:`SimulatedNoise`; gaps are NaN frames, as
+    :func:`fused_span` keeps them); labels are the action ids, subjects the session names.
     """
     from recorder.config import load_procedure
     from recorder.sim.motion import OperatorStyle, action_windows, build_timeline, hand_joints
@@ -183,25 +222,10 @@ def simulated_motions(
             start = max(0.0, start + rng.uniform(-noise.cut_s, noise.cut_s))
             end = min(timeline.duration, end + rng.uniform(-noise.cut_s, noise.cut_s))
             t = np.arange(start, end, 1.0 / fps)
-            X = hand_joints(timeline, t)
-            X = X + rng.normal(0, noise.joint_mm / 1000, X.shape) + rng.normal(0, noise.bias_mm / 1000, (1, 21, 3))
-            X = X + rng.normal(0, noise.wrist_mm / 1000, (len(X), 1, 3))
-            keep = _burst_mask(len(X), noise.drop, rng)
+            X = add_fusion_noise(hand_joints(timeline, t), noise, rng)
             label = f"{action}-wrong-motion" if str(action) in wrong else str(action)
-            out.append(Motion(X[keep], label, f"sim{i:03d}", f"sim:{seed}/{i}#action{action}"))
+            out.append(Motion(X, label, f"sim{i:03d}", f"sim:{seed}/{i}#action{action}"))
     return out
-
-
-def _burst_mask(n: int, drop: float, rng: np.random.Generator) -> np.ndarray:
-    """``(n,)`` bool: frames kept, about ``drop`` of them removed in bursts of 1-5 frames (at least 2 kept)."""
-    keep = np.ones(n, bool)
-    target = round(drop * n)
-    while (~keep).sum() < target and keep.sum() > 2:
-        i = int(rng.integers(n))
-        keep[i : i + int(rng.integers(1, 6))] = False
-    if keep.sum() < 2:
-        keep[:2] = True
-    return keep
 
 
 def session_actions(session_path: Path) -> list[Motion]:
@@ -219,9 +243,20 @@ def session_actions(session_path: Path) -> list[Motion]:
     ]
 
 
-def fused_frames(joints: np.ndarray) -> np.ndarray:
-    """The frames of ``(T, 21, 3)`` joints in which every joint was fused (the others are left out)."""
-    return joints[np.all(np.isfinite(joints), axis=(1, 2))]
+def fused_span(joints: np.ndarray) -> np.ndarray:
+    """``(T, 21, 3)`` joints from the first to the last frame in which every joint was fused.
+
+    Frames in between without a fused hand stay NaN, so that the motion keeps its timing (the
+    model's normalisation interpolates them, :func:`analysis.similarity.fill_gaps`); leaving them
+    out would join the two sides of a gap as if no time had passed. Empty when no frame is fused.
+    """
+    full = np.flatnonzero(np.all(np.isfinite(joints), axis=(1, 2)))
+    return joints[full[0] : full[-1] + 1] if len(full) else joints[:0]
+
+
+def fused_count(joints: np.ndarray) -> int:
+    """Frames of ``(T, 21, 3)`` joints in which every joint was fused."""
+    return int(np.all(np.isfinite(joints), axis=(1, 2)).sum())
 
 
 def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
@@ -229,8 +264,8 @@ def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
 
     The label is the action id; an action the simulator's truth marks as done with the wrong motion
     is labelled ``<id>-wrong-motion``, a different class, so that it pairs as *different* with the
-    correct executions. Frames without a fused hand are left out; actions with fewer than
-    ``min_frames`` fused frames are skipped.
+    correct executions. Each action runs from its first to its last frame with a fused hand
+    (:func:`fused_span`); actions with fewer than ``min_frames`` fused frames are skipped.
     """
     import json as _json
 
@@ -247,9 +282,9 @@ def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
                 if dev.get("mode") == "wrong-motion":
                     wrong.add(str(dev["action"]))
         for m in session_actions(folder):
-            joints = fused_frames(m.joints)
-            if len(joints) < min_frames:
-                logger.warning("%s: action %s has %d fused frames, skipped", folder, m.action, len(joints))
+            joints = fused_span(m.joints)
+            if fused_count(joints) < min_frames:
+                logger.warning("%s: action %s has %d fused frames, skipped", folder, m.action, fused_count(joints))
                 continue
             label = f"{m.action}-wrong-motion" if m.action in wrong else m.action
             out.append(Motion(joints, label, m.subject, m.source))

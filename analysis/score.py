@@ -1,8 +1,8 @@
 """Score step: each action's similarity to the standard template (thesis 3.3).
 
 For every action of ``analysis/actions.json`` the right hand's 3D keypoints over the action's frame
-sets (frame sets where the hand was not fused are left out; the model's normalisation resamples
-the rest to a fixed length) are compared with the registered template's action by the Siamese
+sets (from the first to the last with a fused hand; frame sets between without one are
+interpolated by the model's normalisation, which resamples the motion to a fixed length) are compared with the registered template's action by the Siamese
 model (``settings.score.model``): a similarity in [0, 1] and a pass when it reaches
 ``settings.score.threshold``. An action whose hand was fused in fewer than
 ``settings.score.min_hand_share`` of its frame sets is not scored: it cannot pass, and the report
@@ -22,7 +22,7 @@ from analysis import actions as actions_step
 from analysis.context import StepContext, read_output_json
 from analysis.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.keypoints3d import read_keypoints3d
-from analysis.motion_data import Motion
+from analysis.motion_data import Motion, fused_count, fused_span
 from analysis.templates import Template, load_template
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
@@ -33,11 +33,11 @@ OUTPUT = "scores.json"
 
 
 def action_motion(X: np.ndarray, start: int, end: int) -> tuple[np.ndarray, float]:
-    """The fused frames of one action: ``(F, 21, 3)`` metres (frame sets with every joint fused) and
-    the share of the action's frame sets they are."""
+    """One action's hand: ``(F, 21, 3)`` metres from its first to its last frame set with a fused
+    hand (frame sets between without one stay NaN: :func:`~analysis.motion_data.fused_span`), and the
+    share of the action's frame sets with a fused hand."""
     seg = X[start : end + 1]
-    ok = np.all(np.isfinite(seg), axis=(1, 2))
-    return seg[ok], float(ok.mean()) if len(seg) else 0.0
+    return fused_span(seg), fused_count(seg) / len(seg) if len(seg) else 0.0
 
 
 def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Template, model: Any) -> list[dict]:
@@ -64,10 +64,10 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
         joints, share = action_motion(X, act["start_set"], act["end_set"])
         row["hand_share"] = round(share, 3)
         ref = template.joints.get(aid)
-        ref_ok = ref[np.all(np.isfinite(ref), axis=(1, 2))] if ref is not None else None
-        if ref_ok is None or len(ref_ok) < 2:
+        ref_ok = fused_span(ref) if ref is not None else None
+        if ref_ok is None or fused_count(ref_ok) < 2:
             row.update(similarity=None, passed=False, reason=f"the template has no usable hand data for action {aid}")
-        elif share < settings.min_hand_share or len(joints) < 2:
+        elif share < settings.min_hand_share or fused_count(joints) < 2:
             row.update(similarity=None, passed=False, reason=f"hand fused in {share:.0%} of the action's frame sets (needs {settings.min_hand_share:.0%})")
         else:
             pairs.append((len(rows), len(motions), len(motions) + 1))

@@ -104,7 +104,9 @@ def _augment(motion: Motion, rng: np.random.Generator) -> np.ndarray:
     T = len(j)
     keep = rng.uniform(0.85, 1.0)
     start = int(rng.uniform(0, 1 - keep) * T)
-    j = j[start : start + max(2, int(keep * T))]
+    piece = j[start : start + max(2, int(keep * T))]
+    if np.all(np.isfinite(piece), axis=(1, 2)).sum() >= 2:  # a trim must keep some fused frames (gaps are NaN)
+        j = piece
     j = resample(j, max(2, int(len(j) * rng.uniform(0.8, 1.25))))
     a = np.radians(rng.uniform(-20, 20))
     R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])

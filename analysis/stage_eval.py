@@ -58,11 +58,13 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
                 crops[v, t] = models.prepare(frame, camera, procedure)
                 present[v, t] = True
     preds = {}
+    # settings.every: the models run on every n-th frame set and each frame set holds the last prediction (as the stages step does)
+    held = np.arange(0, T, settings.every)[np.searchsorted(np.arange(0, T, settings.every), np.arange(T), side="right") - 1]
     for cell in models.models:
         p = np.zeros((len(views), T), np.int64)
         for v in range(len(views)):
             p[v] = models.predict(cell, crops[v])[0]
-        preds[cell] = np.ma.array(p, mask=~present)
+        preds[cell] = np.ma.array(p[:, held], mask=~present[:, held])
     if models.mode == "single":
         per_view = np.ma.getdata(preds[0])
         timeline = run_state_machine(sequence_lookup(consensus(preds[0], settings.consensus)), T, settings.n_stable, "single")

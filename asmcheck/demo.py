@@ -4,8 +4,10 @@
    stage models, a correct template session, and the test sessions: one correct and one per
    deviation, each by another operator.
 2. Train the stage models (ultralytics, offline, from the packaged yaml) on the training sessions and
-   the template session, and the similarity model on motions drawn from the simulator's motion
-   model (``sim:N``, nothing rendered); both are kept in ``OUT/models`` and reused by a later run.
+   the template session (kept in ``OUT/models`` and reused by a later run). The similarity model is
+   the one shipped in ``asmcheck/models/similarity`` (made by ``tools/make_demo_similarity.sh``:
+   pretrained on the simulator's motion model, fine-tuned on 30 analysed simulated sessions;
+   training it takes longer than the demo may), with the threshold calibrated there.
 3. Analyse the template session and register it as the procedure's standard template.
 4. Analyse every test session (``--jobs`` at a time) and compare each verdict with the simulator's
    truth (:func:`analysis.verdict.check_against_truth`).
@@ -40,17 +42,22 @@ class DemoSession:
     deviation: str = "none"
 
 
+#: seeds and operators of the demo: none of them was used to make the shipped similarity model
+#: (seeds 40-51, 100-103, 120-129, 140-145; operators 0-11)
 PLAN: tuple[DemoSession, ...] = (
     DemoSession("train-1", "train", 201, 20),
     DemoSession("train-2", "train", 202, 21),
-    DemoSession("template", "template", 200, 0),
-    DemoSession("test-none", "test", 211, 1),
-    DemoSession("test-skip-stage", "test", 212, 2, "skip-stage"),
-    DemoSession("test-swap-order", "test", 213, 3, "swap-order"),
-    DemoSession("test-rework", "test", 214, 4, "rework"),
-    DemoSession("test-wrong-motion", "test", 215, 5, "wrong-motion"),
-    DemoSession("test-incomplete", "test", 216, 6, "incomplete"),
+    DemoSession("template", "template", 200, 30),
+    DemoSession("test-none", "test", 211, 31),
+    DemoSession("test-skip-stage", "test", 212, 32, "skip-stage"),
+    DemoSession("test-swap-order", "test", 213, 33, "swap-order"),
+    DemoSession("test-rework", "test", 214, 34, "rework"),
+    DemoSession("test-wrong-motion", "test", 215, 35, "wrong-motion"),
+    DemoSession("test-incomplete", "test", 216, 36, "incomplete"),
 )
+
+#: the shipped similarity model and its calibrated threshold (``calibration.json``)
+SIMILARITY_MODEL = Path(__file__).resolve().parent / "models" / "similarity"
 
 #: rendering: half size, 10 frame sets per second (keeps the demo within minutes on 2 cores)
 SCALE, FPS = 0.5, 10.0
@@ -66,14 +73,18 @@ KEYPOINTS = (
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of the demo's training (the defaults fit the demo in minutes on 2 cores)."""
+    """The demo's stage training and models (the defaults fit the demo in minutes on 2 cores).
 
-    stage_mode: str = "group"
-    stage_epochs: int = 6
+    ``single`` mode: one small model trains in about 1.5 min here, and on this protocol it matched
+    the full-size group's timeline accuracy (README); the group's six models would not fit the
+    demo's time.
+    """
+
+    stage_mode: str = "single"
+    stage_epochs: int = 15
     stage_imgsz: int = 64
     stage_stride: int = 2
-    similarity_sessions: int = 300
-    similarity_epochs: int = 12
+    similarity_model: Path = SIMILARITY_MODEL
     jobs: int = 2
 
 
@@ -128,7 +139,7 @@ def simulate_all(out: Path, jobs: int, say: Callable[[str], None]) -> None:
 
 
 def train_models(out: Path, config: DemoConfig, say: Callable[[str], None]) -> tuple[Path, Path]:
-    """The stage models and the similarity model in ``out/models`` (trained unless already there)."""
+    """The stage models in ``out/models/stages`` (trained unless already there) and the similarity model."""
     from recorder.config import load_procedure
 
     models = out / "models"
@@ -150,31 +161,27 @@ def train_models(out: Path, config: DemoConfig, say: Callable[[str], None]) -> t
         say(f"  stage models trained in {time.perf_counter() - t0:.0f} s")
     else:
         say(f"stage models: {stages} (kept)")
-    similarity = models / "similarity"
-    if not (similarity / "model.json").exists():
-        from analysis.motion_data import simulated_motions
-        from analysis.similarity_eval import train_and_save, with_epochs
-        from analysis.similarity_model import ModelConfig
-
-        n = config.similarity_sessions
-        say(f"training the similarity model on the actions of {n} simulated operators (motion model, nothing rendered) ...")
-        t0 = time.perf_counter()
-        tmp = models / ".similarity.incomplete"
-        if tmp.exists():
-            import shutil
-
-            shutil.rmtree(tmp)
-        result = train_and_save(simulated_motions(n), tmp, with_epochs(ModelConfig(), config.similarity_epochs), [f"sim:{n}"])
-        tmp.rename(similarity)
-        say(f"  similarity model trained in {time.perf_counter() - t0:.0f} s: validation accuracy {result.val['accuracy']:.3f} at {result.threshold:.3f}")
-    else:
-        say(f"similarity model: {similarity} (kept)")
+    similarity = config.similarity_model
+    if not (similarity / "model.json").is_file():
+        raise AsmcheckError(similarity, "no similarity model here (model.json); train one with `asmcheck train similarity`")
+    say(f"similarity model: {similarity}")
     return stages, similarity
+
+
+def model_threshold(similarity: Path) -> float:
+    """The similarity threshold for a model folder: its ``calibration.json`` (from ``asmcheck eval score``
+    on analysed sessions), else the threshold chosen on its validation pairs (``model.json``)."""
+    calibration = similarity / "calibration.json"
+    source = calibration if calibration.is_file() else similarity / "model.json"
+    try:
+        return float(json.loads(source.read_text(encoding="utf-8"))["threshold"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise AsmcheckError(source, f"no readable threshold ({exc})") from None
 
 
 def demo_overrides(out: Path, stages: Path, similarity: Path) -> tuple[str, ...]:
     """The settings the demo analyses with: MediaPipe thresholds for renders, its models and templates, and the model's threshold."""
-    threshold = json.loads((similarity / "model.json").read_text(encoding="utf-8"))["threshold"]
+    threshold = model_threshold(similarity)
     return (
         *KEYPOINTS,
         f'settings.stages.models="{stages}"',

@@ -33,7 +33,7 @@ def test_help_lists_built_commands() -> None:
 
     from asmcheck.cli import app
 
-    built = ["analyze", "bench", "calibrate", "eval", "export", "import", "info", "record", "review", "simulate", "template", "train"]
+    built = ["analyze", "bench", "calibrate", "demo", "eval", "export", "import", "info", "record", "review", "simulate", "template", "train"]
     assert sorted(typer.main.get_command(app).commands) == built
     result = run("--help")
     assert result.returncode == 0

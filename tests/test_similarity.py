@@ -166,13 +166,16 @@ def test_simulated_motions_follow_the_simulator_truth() -> None:
     assert {"1", "2", "3", "4", "5"} <= labels and any(lab.endswith("-wrong-motion") for lab in labels)
     assert len({m.subject for m in motions}) == 12
     for m in motions:
-        assert m.joints.ndim == 3 and m.joints.shape[1:] == (21, 3) and len(m.joints) >= 2 and np.all(np.isfinite(m.joints))
+        assert m.joints.ndim == 3 and m.joints.shape[1:] == (21, 3) and len(m.joints) >= 2
+        assert np.all(np.isfinite(m.joints[[0, -1]]))  # gaps are NaN frames inside the action, never at its ends
     # deterministic for a seed, different for another
     again = simulated_motions(12, seed=3)
-    assert all(np.array_equal(a.joints, b.joints) for a, b in zip(motions, again))
+    assert all(np.array_equal(a.joints, b.joints, equal_nan=True) for a, b in zip(motions, again))
+    assert any(np.isnan(m.joints).any() for m in motions)
     assert not np.array_equal(simulated_motions(12, seed=4)[0].joints, motions[0].joints)
     # without noise and drops, the motion is the simulator's true hand over the action's window
-    clean = simulated_motions(2, seed=3, noise=SimulatedNoise(joint_mm=0, bias_mm=0, wrist_mm=0, drop=0, cut_s=0), wrong_share=0.0)
+    quiet = SimulatedNoise(wrist_mm=0, joint_mm=0, bias_mm=0, burst_rate=0, gap_rate=0, cut_s=0)
+    clean = simulated_motions(2, seed=3, noise=quiet, wrong_share=0.0)
     station = Station.build(procedure, np.random.default_rng([3, 0, 2]))
     timeline = build_timeline(procedure, station, OperatorStyle.sample(0), "none", np.random.default_rng([3, 0, 3]))
     action, _, start, end = action_windows(timeline, lead_s=0.4, lag_s=1.0)[0]

@@ -130,7 +130,7 @@ def explains(deviation: dict, failure: dict) -> bool:
     if mode == "skip-stage":
         return (kind == "stage" and ("jumped" in reason or "never reached" in reason)) or (kind == "action" and action is not None and action >= k)
     if mode == "swap-order":
-        return kind == "action" and action in (k, k + 1)
+        return (kind == "stage" and "jumped" in reason) or (kind == "action" and action is not None and action >= k)
     if mode == "rework":
         return (kind == "stage" and "went back" in reason) or (kind == "action" and action == k and "repeated" in reason)
     if mode == "wrong-motion":

@@ -140,6 +140,7 @@ def info(
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for the demo's sessions, models and templates (kept and reused by a later run).")] = Path("out/demo"),
     jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Sessions simulated and analysed at once.")] = 2,
+    stage_models: Annotated[Path | None, typer.Option(help="Stage models folder (default: the shipped asmcheck/models/stages).", show_default=False)] = None,
     similarity_model: Annotated[
         Path | None,
         typer.Option(help="Similarity model folder (default: the shipped asmcheck/models/similarity, with its calibrated threshold).", show_default=False),
@@ -148,14 +149,14 @@ def demo(
     """The main job on the embedded default: simulate a station's sessions, train the models, register a template, analyse
     and judge every test session, and compare each verdict with the simulator's truth.
 
-    Sessions: two correct ones train the stage models, a correct one becomes the template, and six test sessions (one correct,
-    one each with skip-stage, swap-order, rework, wrong-motion and incomplete) are analysed with `asmcheck analyze`'s steps.
-    The similarity model is the shipped one (tools/make_demo_similarity.sh made it). Each test session's Rerun recording is
+    Sessions: a correct one becomes the template, and six test sessions (one correct, one each with skip-stage, swap-order,
+    rework, wrong-motion and incomplete) are analysed with `asmcheck analyze`'s steps. The models are the shipped ones
+    (tools/make_demo_models.sh made them from other simulated sessions). Each test session's Rerun recording is
     OUT/<session>/analysis/review.rrd (`asmcheck review OUT/<session>`). Exit code 0 when it ran to the end.
     """
-    from asmcheck.demo import SIMILARITY_MODEL, DemoConfig, run_demo
+    from asmcheck.demo import SIMILARITY_MODEL, STAGE_MODELS, DemoConfig, run_demo
 
-    config = DemoConfig(jobs=jobs, similarity_model=similarity_model or SIMILARITY_MODEL)
+    config = DemoConfig(stage_models=stage_models or STAGE_MODELS, similarity_model=similarity_model or SIMILARITY_MODEL, jobs=jobs)
     result = run_demo(out, config, say=typer.echo, on_session=lambda r: typer.echo(f"  analysed {r.session.name}: {r.status}"))
     typer.echo("")
     typer.echo(f"{'session':<20} {'truth':<8} {'verdict':<10} {'matches':<8} reasons")

@@ -1,18 +1,18 @@
 """``asmcheck demo``: the whole product on the embedded default (the simulated station), end to end.
 
-1. Simulate the sessions of :data:`PLAN` (in parallel processes): two correct sessions that train the
-   stage models, a correct template session, and the test sessions: one correct and one per
-   deviation, each by another operator.
-2. Train the stage models (ultralytics, offline, from the packaged yaml) on the training sessions and
-   the template session (kept in ``OUT/models`` and reused by a later run). The similarity model is
-   the one shipped in ``asmcheck/models/similarity`` (made by ``tools/make_demo_similarity.sh``:
-   pretrained on the simulator's motion model, fine-tuned on 30 analysed simulated sessions;
-   training it takes longer than the demo may), with the threshold calibrated there.
+1. Simulate the sessions of :data:`PLAN` (in parallel processes): a correct template session and the
+   test sessions, one correct and one per deviation, each by an operator and on a station (seed)
+   that no model has seen.
+2. Take the models shipped in ``asmcheck/models/`` (``tools/make_demo_models.sh`` made them, from
+   simulated sessions: training them takes longer than the demo may, and stage models trained on
+   the two or three sessions the demo could afford generalised poorly, README): a single YOLO stage
+   classifier, and the Siamese similarity model (pretrained on the simulator's motion model,
+   fine-tuned on 30 analysed sessions) with its calibrated threshold.
 3. Analyse the template session and register it as the procedure's standard template.
 4. Analyse every test session (``--jobs`` at a time) and compare each verdict with the simulator's
    truth (:func:`analysis.verdict.check_against_truth`).
 
-Everything is resumable: sessions, models and analysis steps already in ``OUT`` are kept.
+Everything is resumable: sessions, templates and analysis steps already in ``OUT`` are kept.
 """
 
 from __future__ import annotations
@@ -42,11 +42,9 @@ class DemoSession:
     deviation: str = "none"
 
 
-#: seeds and operators of the demo: none of them was used to make the shipped similarity model
+#: seeds and operators of the demo: none of them was used to make the shipped models
 #: (seeds 40-51, 100-103, 120-129, 140-145; operators 0-11)
 PLAN: tuple[DemoSession, ...] = (
-    DemoSession("train-1", "train", 201, 20),
-    DemoSession("train-2", "train", 202, 21),
     DemoSession("template", "template", 200, 30),
     DemoSession("test-none", "test", 211, 31),
     DemoSession("test-skip-stage", "test", 212, 32, "skip-stage"),
@@ -56,7 +54,8 @@ PLAN: tuple[DemoSession, ...] = (
     DemoSession("test-incomplete", "test", 216, 36, "incomplete"),
 )
 
-#: the shipped similarity model and its calibrated threshold (``calibration.json``)
+#: the shipped models: the stage classifier, and the similarity model with its calibrated threshold (``calibration.json``)
+STAGE_MODELS = Path(__file__).resolve().parent / "models" / "stages"
 SIMILARITY_MODEL = Path(__file__).resolve().parent / "models" / "similarity"
 
 #: rendering: half size, 10 frame sets per second (keeps the demo within minutes on 2 cores)
@@ -73,17 +72,9 @@ KEYPOINTS = (
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """The demo's stage training and models (the defaults fit the demo in minutes on 2 cores).
+    """The demo's models and parallelism."""
 
-    ``single`` mode: one small model trains in about 1.5 min here, and on this protocol it matched
-    the full-size group's timeline accuracy (README); the group's six models would not fit the
-    demo's time.
-    """
-
-    stage_mode: str = "single"
-    stage_epochs: int = 15
-    stage_imgsz: int = 64
-    stage_stride: int = 2
+    stage_models: Path = STAGE_MODELS
     similarity_model: Path = SIMILARITY_MODEL
     jobs: int = 2
 
@@ -138,34 +129,15 @@ def simulate_all(out: Path, jobs: int, say: Callable[[str], None]) -> None:
             say(f"  simulated {fut.result()}")
 
 
-def train_models(out: Path, config: DemoConfig, say: Callable[[str], None]) -> tuple[Path, Path]:
-    """The stage models in ``out/models/stages`` (trained unless already there) and the similarity model."""
-    from recorder.config import load_procedure
-
-    models = out / "models"
-    models.mkdir(exist_ok=True)
-    stages = models / "stages"
-    if not (stages / "manifest.json").exists():
-        from analysis.stage_models import train_stage_models
-
-        sessions = [out / s.name for s in PLAN if s.role == "train"] + [out / s.name for s in PLAN if s.role == "template"]
-        say(f"training the stage models ({config.stage_mode}, {config.stage_epochs} epochs, {config.stage_imgsz} px) on {len(sessions)} sessions ...")
-        t0 = time.perf_counter()
-        tmp = models / ".stages.incomplete"
-        if tmp.exists():
-            import shutil
-
-            shutil.rmtree(tmp)
-        train_stage_models(sessions, tmp, load_procedure(), config.stage_mode, 1, config.stage_epochs, config.stage_imgsz, config.stage_stride)
-        tmp.rename(stages)
-        say(f"  stage models trained in {time.perf_counter() - t0:.0f} s")
-    else:
-        say(f"stage models: {stages} (kept)")
-    similarity = config.similarity_model
-    if not (similarity / "model.json").is_file():
-        raise AsmcheckError(similarity, "no similarity model here (model.json); train one with `asmcheck train similarity`")
-    say(f"similarity model: {similarity}")
-    return stages, similarity
+def check_models(config: DemoConfig, say: Callable[[str], None]) -> tuple[Path, Path]:
+    """The stage models and the similarity model the demo uses (an error names a missing one)."""
+    if not (config.stage_models / "manifest.json").is_file():
+        raise AsmcheckError(config.stage_models, "no stage models here (manifest.json); train them with `asmcheck train stages`")
+    if not (config.similarity_model / "model.json").is_file():
+        raise AsmcheckError(config.similarity_model, "no similarity model here (model.json); train one with `asmcheck train similarity`")
+    say(f"stage models: {config.stage_models}")
+    say(f"similarity model: {config.similarity_model} (threshold {model_threshold(config.similarity_model):g})")
+    return config.stage_models, config.similarity_model
 
 
 def model_threshold(similarity: Path) -> float:
@@ -208,7 +180,7 @@ def run_demo(out: Path, config: DemoConfig | None = None, say: Callable[[str], N
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     simulate_all(out, config.jobs, say)
-    stages, similarity = train_models(out, config, say)
+    stages, similarity = check_models(config, say)
     overrides = demo_overrides(out, stages, similarity)
     steps = "review.build:ANALYZE_STEPS"
     template = out / next(s.name for s in PLAN if s.role == "template")

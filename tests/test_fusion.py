@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from analysis.depth import sample_depth
-from analysis.fusion import OK, ONE_VIEW_DEPTH, REASONS, TOO_FEW, FusionOptions, fuse_points
+from analysis.fusion import DISAGREE, OK, ONE_VIEW_DEPTH, REASONS, TOO_FEW, FusionOptions, fuse_points
 from analysis.smoothing import gap_lengths, smooth, thesis_smooth
 from recorder.rig import default_rig, project
 
@@ -75,6 +75,23 @@ def test_gross_outlier_view_is_rejected() -> None:
     assert f.rejected[:30, 2].all() and not f.rejected[30:].any()
     assert np.all(f.n_views[:30] == 2)
     assert np.median(np.linalg.norm(f.X[:30] - X[:30], axis=1)) < 0.005
+
+
+def test_two_views_that_disagree_are_rejected() -> None:
+    """With two views left, the wrong one cannot be told apart: a point they miss by more than disagree_px is NaN."""
+    X = _points(200, 8)
+    rng = np.random.default_rng(9)
+    px = _px(X) + rng.normal(0, 1.0, (3, 200, 2))
+    px[0] = np.nan  # webcams only
+    # the right webcam found something else: a point 10 cm off the epipolar plane (no 3D point explains both views)
+    left, right = RIG.cameras[1].center_world, RIG.cameras[2].center_world
+    n = np.cross(left - X[:20], right - X[:20])
+    px[2, :20] = project(RIG.cameras[2], X[:20] + 0.1 * n / np.linalg.norm(n, axis=1, keepdims=True))
+    f = fuse_points(RIG, px, None, FusionOptions(use_depth=False))
+    assert np.all(f.reason[:20] == DISAGREE) and np.isnan(f.X[:20]).all() and np.isnan(f.reproj_px[:20]).all()
+    assert np.all(f.reason[20:] == OK) and np.median(np.linalg.norm(f.X[20:] - X[20:], axis=1)) < 0.005
+    loose = fuse_points(RIG, px, None, FusionOptions(use_depth=False, disagree_px=1e6))
+    assert np.all(loose.reason == OK)  # the setting is what rejects them
 
 
 def test_depth_lookup_is_robust() -> None:

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Makes the similarity model that `asmcheck demo` ships with (asmcheck/models/similarity/).
+# Makes the models that `asmcheck demo` ships with (asmcheck/models/stages/, asmcheck/models/similarity/).
 #
-#   bash tools/make_demo_similarity.sh WORKDIR      (about 1.5 hours on 2 cores; WORKDIR needs ~3 GB)
+#   bash tools/make_demo_models.sh WORKDIR      (about 2 hours on 2 cores; WORKDIR needs ~3 GB)
 #
-# 1. simulate 12 correct sessions and train group stage models on them (they cut the actions);
+# 1. simulate 12 correct sessions; train group stage models on them (they cut the actions of the
+#    fine-tuning sessions) and the single stage classifier the demo ships (96 px, 10 epochs);
 # 2. simulate the fine-tuning sessions: 16 correct, 14 with a wrong-motion action (seeds 40-51,
 #    100-103, 120-129, 140-145; operators 0-11: none of them is in the demo);
 # 3. analyse them (MediaPipe thresholds for the rendered hand, as the demo analyses);
@@ -14,7 +15,7 @@
 # Results vary slightly from run to run (thread scheduling in training); the README gives the
 # figures of the shipped model.
 set -euo pipefail
-WORK=${1:?usage: make_demo_similarity.sh WORKDIR}
+WORK=${1:?usage: make_demo_models.sh WORKDIR}
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 A="$HERE/.venv/bin/asmcheck"
 mkdir -p "$WORK" && cd "$WORK"
@@ -23,6 +24,7 @@ sim() { [ -f "$1/session.json" ] || "$A" simulate "$1" --seed "$2" --operator "$
 
 for i in $(seq 0 11); do sim "s$i" $((40 + i)) "$i" none; done
 [ -f stages/manifest.json ] || "$A" train stages --sessions s0 s1 s2 s3 s4 s6 s7 s8 s9 s10 s11 s5 --mode group --out stages
+[ -f single/manifest.json ] || "$A" train stages --sessions s0 s1 s2 s3 s4 s6 s7 s8 s9 s10 s11 s5 --mode single --imgsz 96 --epochs 10 --out single
 G=(--set "settings.stages.models=\"$WORK/stages\"")
 
 for i in 0 1 2 3; do sim "w$i" $((100 + i)) $((8 + i)) wrong-motion; done
@@ -46,8 +48,9 @@ work = Path(sys.argv[1])
 last = (work / "evalscore.txt").read_text().strip().splitlines()[-1]
 m = re.match(r"threshold: ([0-9.]+)\s+\(accuracy ([0-9.]+), ROC-AUC ([0-9.]+) over (\d+) scored actions\)", last)
 th, acc, auc, n = float(m[1]), float(m[2]), float(m[3]), int(m[4])
-cal = {"threshold": th, "accuracy": acc, "roc_auc": auc, "actions": n, "how": "asmcheck eval score on the 30 fine-tuning sessions (tools/make_demo_similarity.sh)"}
+cal = {"threshold": th, "accuracy": acc, "roc_auc": auc, "actions": n, "how": "asmcheck eval score on the 30 fine-tuning sessions (tools/make_demo_models.sh)"}
 (work / "model" / "calibration.json").write_text(json.dumps(cal, indent=2) + "\n")
 print(f"wrote {work / 'model' / 'calibration.json'}: threshold {th}")
 EOF
-echo "copy $WORK/model/{model.safetensors,model.json,calibration.json} to $HERE/asmcheck/models/similarity/"
+# into the package: the similarity model as it is, the stage classifier's weights in float16 (half the size)
+"$HERE/.venv/bin/python" "$HERE/tools/package_demo_models.py" "$WORK" "$HERE/asmcheck/models"

@@ -1,6 +1,6 @@
 """Copy the models made by tools/make_demo_models.sh into asmcheck/models/ (stage weights as float16).
 
-    .venv/bin/python tools/package_demo_models.py WORKDIR asmcheck/models
+.venv/bin/python tools/package_demo_models.py WORKDIR asmcheck/models
 """
 
 from __future__ import annotations

@@ -487,11 +487,14 @@ def pipeline_lines(r: dict) -> list[str]:
     T, fps = r["frame_sets"], r["fps"]
     steps = [s["step"] for s in r["rows"][0]["steps"]]
     for i, step in enumerate(steps):
-        cells = [f"skipped ({s['skipped']})"[:34] if "skipped" in s else _rate(s["seconds"], T, fps) for s in (row["steps"][i] for row in r["rows"])]
+        cells = ["skipped" if "skipped" in s else _rate(s["seconds"], T, fps) for s in (row["steps"][i] for row in r["rows"])]
         lines.append(f"  {step:<12}" + "".join(f" {c:>34}" for c in cells))
     lines.append(f"  {'total':<12}" + "".join(f" {_rate(row['total_s'], T, fps):>34}" for row in r["rows"]))
     lines.append(f"  {'peak memory':<12}" + "".join(f" {row['peak_mb']:>29.0f} MB" for row in r["rows"]))
     first = r["rows"][0]
+    for s in first["steps"]:
+        if "skipped" in s:
+            lines.append(f"  {s['step']} skipped: {s['skipped']}")
     ran = sorted((s for s in first["steps"] if "seconds" in s), key=lambda s: -s["seconds"])
     lines.append("  where the time goes (" + first["variant"] + "): " + ", ".join(f"{s['step']} {100 * s['seconds'] / first['total_s']:.0f}%" for s in ran[:3]))
     summary = [f"{row['variant']} {row['sets_per_s'] / fps:.2f}x real time ({row['sets_per_s']:.1f} sets/s), peak {row['peak_mb']:.0f} MB" for row in r["rows"]]

@@ -138,7 +138,7 @@ def info(
 
 @app.command()
 def demo(
-    out: Annotated[Path, typer.Option(help="Folder for the demo's sessions, models and templates (kept and reused by a later run).")] = Path("out/demo"),
+    out: Annotated[Path, typer.Option(help="Folder for the demo's sessions and templates (kept and reused by a later run).")] = Path("out/demo"),
     jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Sessions simulated and analysed at once.")] = 2,
     stage_models: Annotated[Path | None, typer.Option(help="Stage models folder (default: the shipped asmcheck/models/stages).", show_default=False)] = None,
     similarity_model: Annotated[
@@ -146,8 +146,8 @@ def demo(
         typer.Option(help="Similarity model folder (default: the shipped asmcheck/models/similarity, with its calibrated threshold).", show_default=False),
     ] = None,
 ) -> None:
-    """The main job on the embedded default: simulate a station's sessions, train the models, register a template, analyse
-    and judge every test session, and compare each verdict with the simulator's truth.
+    """The main job on the embedded default: simulate a station's sessions, register a template, analyse and judge every test
+    session, and compare each verdict with the simulator's truth.
 
     Sessions: a correct one becomes the template, and six test sessions (one correct, one each with skip-stage, swap-order,
     rework, wrong-motion and incomplete) are analysed with `asmcheck analyze`'s steps. The models are the shipped ones

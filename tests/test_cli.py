@@ -39,7 +39,7 @@ def test_help_lists_built_commands() -> None:
     assert result.returncode == 0
     commands = result.stdout[result.stdout.index("Commands") :]
     listed = [ln.split()[1] for ln in commands.splitlines() if ln.startswith("│ ") and ln[2] != " "]
-    assert listed == ["info", "record", "analyze", "review", "import", "export", "simulate", "calibrate", "template", "train", "eval", "bench"]
+    assert listed == ["info", "demo", "record", "analyze", "review", "import", "export", "simulate", "calibrate", "template", "train", "eval", "bench"]
 
 
 def test_info_runs() -> None:

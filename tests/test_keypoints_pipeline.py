@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import REPO, SHARED_DATA, needs_hand_model
 
+from analysis.fusion import REASONS
 from analysis.keypoints3d import read_keypoints3d
 from analysis.pipeline import run_pipeline, step_names
 from recorder.errors import AsmcheckError
@@ -31,7 +32,7 @@ def test_full_pipeline_on_a_simulated_session(tmp_path: Path) -> None:
     k = read_keypoints3d(session / "analysis" / "keypoints3d.parquet")
     T = len(k["time_ns"])
     assert k["X"].shape == (T, 21, 3) and T > 50
-    assert set(np.unique(k["reason"])) <= {"ok", "one view + depth", "too few views", "solver diverged"}
+    assert set(np.unique(k["reason"])) <= set(REASONS)
     assert np.all(np.isnan(k["X"][~k["valid"]]))
     again = run_pipeline(session, overrides=["settings.keypoints.detection_confidence=0.5"])
     assert all(o.status == "skipped" for o in again)

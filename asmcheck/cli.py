@@ -1045,6 +1045,16 @@ def bench_fusion(
         typer.echo(line)
 
 
+def _bench_session(session: Path | None, duration: float, tmp: Path) -> Path:
+    """The benchmark's session: the one given, else ``duration`` seconds simulated at full size into ``tmp``."""
+    if session is not None:
+        return session
+    from recorder.sim.station import SimOptions, simulate_session
+
+    typer.echo(f"simulating {duration:.0f} s at full size ...")
+    return simulate_session(tmp / "session", SimOptions(seed=0, duration_s=duration)).path
+
+
 @bench_app.command("pipeline")
 def bench_pipeline(
     session: Annotated[
@@ -1069,11 +1079,7 @@ def bench_pipeline(
 
     overrides = tuple(settings or ())
     with tempfile.TemporaryDirectory(prefix="asmcheck-bench-", dir=workdir) as tmp:
-        if session is None:
-            from recorder.sim.station import SimOptions, simulate_session
-
-            typer.echo(f"simulating {duration:.0f} s at full size ...")
-            session = simulate_session(Path(tmp) / "session", SimOptions(seed=0, duration_s=duration)).path
+        session = _bench_session(session, duration, Path(tmp))
         proc = load_session_procedure(open_session(session), procedure, overrides)
         variants = [PipelineVariant("defaults", overrides), PipelineVariant("views one after another", overrides, workers=1)]
         if proc.settings.stages.models and proc.settings.stages.every != 1:
@@ -1136,11 +1142,7 @@ def bench_review(
     from review.bench import review_benchmark, review_lines
 
     with tempfile.TemporaryDirectory(prefix="asmcheck-bench-") as tmp:
-        if session is None:
-            from recorder.sim.station import SimOptions, simulate_session
-
-            typer.echo(f"simulating {duration:.0f} s at full size ...")
-            session = simulate_session(Path(tmp) / "session", SimOptions(seed=0, duration_s=duration)).path
+        session = _bench_session(session, duration, Path(tmp))
         for line in review_lines(review_benchmark(session)):
             typer.echo(line)
 

@@ -472,7 +472,8 @@ def pipeline_benchmark(
             rows.append({**row, "sets_per_s": T / total, "peak_mb": mem.peak / 1e6})
             if progress is not None:
                 progress(f"{variant.name}: {total:.1f} s, {T / total:.1f} frame sets/s, peak {mem.peak / 1e6:.0f} MB")
-    duration = (session.timestamps(ref.name).host_time_ns[-1] - session.timestamps(ref.name).host_time_ns[0]) / 1e9
+    ts = session.timestamps(ref.name).host_time_ns
+    duration = (ts[-1] - ts[0]) / 1e9
     return {"session": str(session_path), "frame_sets": T, "fps": fps, "duration_s": duration, "cpus": os.cpu_count(), "rows": rows}
 
 

@@ -267,7 +267,7 @@ def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
     correct executions. Each action runs from its first to its last frame with a fused hand
     (:func:`fused_span`); actions with fewer than ``min_frames`` fused frames are skipped.
     """
-    import json as _json
+    from recorder.sim.station import wrong_motion_actions
 
     root = Path(root)
     folders = [root] if (root / "analysis" / "actions.json").exists() else sorted(p for p in root.iterdir() if (p / "analysis" / "actions.json").exists())
@@ -275,12 +275,7 @@ def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
         raise AsmcheckError(root, "no analysed sessions here (SESSION/analysis/actions.json)")
     out = []
     for folder in folders:
-        wrong: set[str] = set()
-        truth = folder / "ground_truth" / "truth.json"
-        if truth.exists():
-            for dev in _json.loads(truth.read_text(encoding="utf-8")).get("deviations", []):
-                if dev.get("mode") == "wrong-motion":
-                    wrong.add(str(dev["action"]))
+        wrong = {str(a) for a in wrong_motion_actions(folder)}
         for m in session_actions(folder):
             joints = fused_span(m.joints)
             if fused_count(joints) < min_frames:

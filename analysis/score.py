@@ -2,8 +2,8 @@
 
 For every action of ``analysis/actions.json`` the right hand's 3D keypoints over the action's frame
 sets (from the first to the last with a fused hand; frame sets between without one are
-interpolated by the model's normalisation, which resamples the motion to a fixed length) are compared with the registered template's action by the Siamese
-model (``settings.score.model``): a similarity in [0, 1] and a pass when it reaches
+interpolated by the model's normalisation, which resamples the motion to a fixed length) are
+compared with the registered template's action by the Siamese model (``settings.score.model``): a similarity in [0, 1] and a pass when it reaches
 ``settings.score.threshold``. An action whose hand was fused in fewer than
 ``settings.score.min_hand_share`` of its frame sets is not scored: it cannot pass, and the report
 says why. Output ``analysis/scores.json``.
@@ -142,14 +142,12 @@ def calibrate_threshold(session_paths: list[Path], procedure: Procedure, templat
     the per-action rows. Actions with too little hand data are listed and left out.
     """
     from analysis.similarity import best_threshold, pair_metrics
+    from recorder.sim.station import wrong_motion_actions
 
     rows = []
     for path in session_paths:
         path = Path(path)
-        wrong: set[int] = set()
-        truth = path / "ground_truth" / "truth.json"
-        if truth.exists():
-            wrong = {int(d["action"]) for d in json.loads(truth.read_text(encoding="utf-8")).get("deviations", []) if d.get("mode") == "wrong-motion"}
+        wrong = wrong_motion_actions(path)
         acts = actions_step.read_actions(path)
         X = read_keypoints3d(path / "analysis" / KEYPOINTS)["X"]
         for r in score_actions(procedure, acts, X, template, model):

@@ -59,7 +59,7 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
                 present[v, t] = True
     preds = {}
     # settings.every: the models run on every n-th frame set and each frame set holds the last prediction (as the stages step does)
-    held = np.arange(0, T, settings.every)[np.searchsorted(np.arange(0, T, settings.every), np.arange(T), side="right") - 1]
+    held = np.arange(T) // settings.every * settings.every
     for cell in models.models:
         p = np.zeros((len(views), T), np.int64)
         for v in range(len(views)):

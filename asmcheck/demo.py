@@ -173,7 +173,7 @@ def run_demo(out: Path, config: DemoConfig | None = None, say: Callable[[str], N
     from analysis.templates import add_template, load_template
     from analysis.verdict import check_against_truth, read_report
     from recorder.config import load_procedure
-    from recorder.sim.station import load_truth
+    from recorder.sim.station import truth_deviations
 
     config = DemoConfig() if config is None else config
     start = time.perf_counter()
@@ -199,12 +199,11 @@ def run_demo(out: Path, config: DemoConfig | None = None, say: Callable[[str], N
     results = analyze_sessions(tests, jobs=config.jobs, steps=steps, overrides=overrides, on_result=on_session)
     demo = DemoResult(out)
     for r in results:
-        truth = load_truth(r.session)
-        if r.status in ("pass", "fail"):
-            check = check_against_truth(read_report(r.session), truth["deviations"])
-        else:
-            check = {"expected": "fail" if truth["deviations"] else "pass", "verdict": r.status, "matches": False, "explained": [], "unexplained": []}
-        deviation = truth["deviations"][0]["detail"] if truth["deviations"] else "none (a correct assembly)"
+        deviations = truth_deviations(r.session)
+        # no verdict or an error: nothing to compare, so it never matches
+        report = read_report(r.session) if r.status in ("pass", "fail") else {"verdict": r.status, "failures": []}
+        check = check_against_truth(report, deviations)
+        deviation = deviations[0]["detail"] if deviations else "none (a correct assembly)"
         demo.rows.append({"session": r.session.name, "truth": deviation, "result": r, "check": check, "rrd": r.session / "analysis" / "review.rrd"})
     demo.seconds = time.perf_counter() - start
     return demo

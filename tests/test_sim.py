@@ -210,3 +210,17 @@ def test_calibration_renders_match_their_truth(tmp_path) -> None:
         assert np.median(np.linalg.norm(corners - truth, axis=1)) < 0.5
         found += 1
     assert planned == 3 * 2 + 2 * 2 and found >= planned - 1
+
+
+def test_truth_deviations_reads_only_the_truth_json(tmp_path: Path) -> None:
+    from recorder.errors import AsmcheckError
+    from recorder.sim.station import truth_deviations, wrong_motion_actions
+
+    assert truth_deviations(tmp_path) == [] and wrong_motion_actions(tmp_path) == set()  # a real recording
+    gt = tmp_path / "ground_truth"
+    gt.mkdir()
+    (gt / "truth.json").write_text('{"deviations": [{"mode": "wrong-motion", "action": 3}, {"mode": "rework", "action": 2}]}')
+    assert wrong_motion_actions(tmp_path) == {3} and len(truth_deviations(tmp_path)) == 2
+    (gt / "truth.json").write_text('{"deviations": [')
+    with pytest.raises(AsmcheckError, match=r"truth\.json: corrupt JSON"):
+        truth_deviations(tmp_path)

@@ -410,6 +410,23 @@ def _write_truth(out: Path, options: SimOptions, procedure: Procedure, rig: Rig,
     return truth
 
 
+def truth_deviations(session: str | Path) -> list[dict]:
+    """The deviations a simulated session's truth records (``ground_truth/truth.json``); ``[]`` for a
+    session without simulator truth (a real recording)."""
+    path = Path(session) / "ground_truth" / "truth.json"
+    if not path.is_file():
+        return []
+    try:
+        return list(json.loads(path.read_text(encoding="utf-8")).get("deviations", []))
+    except json.JSONDecodeError as exc:
+        raise AsmcheckError(path, f"corrupt JSON ({exc.msg})") from None
+
+
+def wrong_motion_actions(session: str | Path) -> set[int]:
+    """The actions a simulated session's truth marks as done with the wrong motion."""
+    return {int(d["action"]) for d in truth_deviations(session) if d.get("mode") == "wrong-motion"}
+
+
 def load_truth(session: str | Path) -> dict:
     """Read ``ground_truth/truth.json`` of a simulated session, plus its arrays as numpy."""
     gt = Path(session) / "ground_truth"

@@ -75,21 +75,22 @@ def _errors(X: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def _fuse(data: FusionBenchData, views: list[int], options: FusionOptions) -> np.ndarray:
+    from analysis.keypoints3d import fuse_session
     from recorder.rig import Rig
 
     rig = Rig(tuple(data.rig.cameras[v] for v in views), data.rig.world_camera)
-    V, T = len(views), data.px.shape[1]
-    f = fuse_points(rig, data.px[views].reshape(V, T * 21, 2), data.depth_mm.reshape(-1), options, group=np.repeat(np.arange(T), 21))
-    return f.X.reshape(T, 21, 3)
+    return fuse_session(rig, data.px[views][:, :, None], data.depth_mm[:, None], options)["X"][:, 0]
 
 
-def accuracy_table(data: FusionBenchData, window: int = 5, max_gap: int = 5) -> list[dict]:
-    """Median / p95 3D error (mm) for each solver variant and smoothing."""
+def accuracy_table(data: FusionBenchData, window: int = 5, max_gap: int = 5, bone_weights: tuple[float, ...] = (0.3, 1.0, 3.0)) -> list[dict]:
+    """Median / p95 3D error (mm) for each solver variant and smoothing (``bone_weights``: the bone-length
+    prior's weights to try, :func:`analysis.fusion.refine_bones`)."""
     V = data.px.shape[0]
     variants = [
         ("DLT", list(range(V)), FusionOptions(refine=False, use_depth=False)),
         ("DLT + LM", list(range(V)), FusionOptions(use_depth=False)),
         ("DLT + LM + depth", list(range(V)), FusionOptions()),
+        *((f"DLT + LM + depth + bone lengths, weight {w:g}", list(range(V)), FusionOptions(bone_weight=w)) for w in bone_weights),
         ("one webcam removed: DLT + LM", [0, 1], FusionOptions(use_depth=False)),
         ("one webcam removed: DLT + LM + depth", [0, 1], FusionOptions()),
     ]
@@ -215,10 +216,10 @@ def fusion_lines(result: dict) -> list[str]:
     lines = [
         f"fusion accuracy on simulator truth ({result['session']}): 2D noise {result['noise_px']:g} px, {100 * result['missing']:.0f}% of detections missing"
     ]
-    lines.append(f"  {'variant':<38}{'fused':>7}   {'raw med / p95 mm':>17}   {'thesis W=5':>13}   {'savgol':>13}")
+    lines.append(f"  {'variant':<50}{'fused':>7}   {'raw med / p95 mm':>17}   {'thesis W=5':>13}   {'savgol':>13}")
     for row in result["accuracy"]:
         cells = "   ".join(f"{row[k][0]:6.2f} / {row[k][1]:5.2f}" for k in ("none", "thesis", "savgol"))
-        lines.append(f"  {row['variant']:<38}{100 * row['fused_share']:>6.1f}%   {cells}")
+        lines.append(f"  {row['variant']:<50}{100 * row['fused_share']:>6.1f}%   {cells}")
         if "added_by_depth" in row:
             n, med, p95 = row["added_by_depth"]
             lines.append(f"  {'':<4}of which {n} joints only depth made fusable (one view + depth): raw median {med:.1f} mm, p95 {p95:.1f} mm")
@@ -230,7 +231,7 @@ def fusion_lines(result: dict) -> list[str]:
     )
     for view, ms in result.get("mediapipe_ms", {}).items():
         lines.append(f"mediapipe: {view}: {ms:.1f} ms/frame")
-    best = min(result["accuracy"][:3], key=lambda r: r["savgol"][0])
+    best = min((r for r in result["accuracy"] if not r["variant"].startswith("one webcam")), key=lambda r: r["savgol"][0])
     lines.append(
         f"summary: batched fusion {s['speedup']:.0f}x faster than the per-point solver at the same error; best {best['variant']} + savgol "
         f"median {best['savgol'][0]:.2f} mm, p95 {best['savgol'][1]:.2f} mm"

@@ -44,6 +44,7 @@ class FusionOptions:
     depth_offset_mm: float = 8.0  # skin surface to joint centre, added to the measured depth
     depth_gate_mm: float = 20.0  # depth farther than this from the views' own solution is an outlier (edge, background)
     hand_gate_mm: float = 60.0  # one view + depth: the depth must lie this close to the rest of the hand (its group)
+    bone_weight: float = 0.0  # weight of the bone-length prior: px of reprojection per 1% of a bone's length (0: off)
 
 
 @dataclass
@@ -267,3 +268,148 @@ def _view_errors(X, Rt, focal, xy, mask):
     d = (uv - xy) * focal[None]
     err = np.linalg.norm(d, axis=2)
     return np.where(mask, err, np.nan)
+
+
+# Rigid distances of the hand (MediaPipe's joint order): the finger and thumb bones, and the palm as a
+# fan from the wrist to every metacarpal head plus the links between neighbouring heads.
+HAND_BONES = np.array(
+    [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11), (11, 12),
+     (0, 13), (13, 14), (14, 15), (15, 16), (0, 17), (17, 18), (18, 19), (19, 20), (5, 9), (9, 13), (13, 17)]
+)  # fmt: skip
+
+
+def bone_lengths(X: np.ndarray) -> np.ndarray:
+    """Each bone's median length over a sequence: ``(T, 21, 3)`` -> ``(B,)`` (units of ``X``), over the
+    frames where both its joints are finite; NaN for a bone never seen whole. Bones: :data:`HAND_BONES`."""
+    check_shape("X", X, ("T", 21, 3))
+    d = np.linalg.norm(X[:, HAND_BONES[:, 1]] - X[:, HAND_BONES[:, 0]], axis=-1)  # (T, B)
+    seen = np.isfinite(d).any(axis=0)
+    out = np.full(len(HAND_BONES), np.nan)
+    out[seen] = np.nanmedian(d[:, seen], axis=0)
+    return out
+
+
+def _bone_terms(X, lengths, active, weight):
+    """Bone residuals ``(T, B)`` (``weight`` per 1% of the bone's length) and their Jacobian rows ``(T, B, 3)``
+    with respect to the child joint (the parent's is the negative); zero where a bone is not used."""
+    i, j = HAND_BONES[:, 0], HAND_BONES[:, 1]
+    d = X[:, j] - X[:, i]
+    n = np.linalg.norm(d, axis=-1)
+    use = active[:, i] & active[:, j] & np.isfinite(lengths)[None] & (n > 0)
+    L = np.where(np.isfinite(lengths), lengths, 1.0)[None]
+    safe = np.where(use, n, 1.0)
+    r = np.where(use, weight * 100.0 * (n / L - 1.0), 0.0)
+    Jc = np.where(use[..., None], weight * 100.0 / L[..., None] * d / safe[..., None], 0.0)
+    return r, Jc
+
+
+def refine_bones(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, X: np.ndarray, used: np.ndarray, depth_used: np.ndarray,
+                 lengths: np.ndarray, options: FusionOptions) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Refine each frame's hand against its views, its depth and a bone-length prior, all joints at once.
+
+    Minimises, per frame, the points' reprojection and depth residuals of :func:`fuse_points` (same
+    units and lambda) plus ``(bone_weight * 100 * (|X_j - X_i| / L_b - 1))^2`` over :data:`HAND_BONES`,
+    where ``L_b`` is the bone's length over the session: a bone 1% longer or shorter than usual costs
+    like ``bone_weight`` px of reprojection error (relative, so it does not depend on the rig's units).
+    Levenberg-Marquardt over the 63 coordinates of each frame, batched over frames. Only the joints
+    fused from two or more views take part; the others are returned unchanged.
+
+    Parameters
+    ----------
+    px
+        ``(V, T, 21, 2)`` distorted pixels, views in rig order (the world camera first).
+    depth_mm
+        ``(T, 21)`` measured depth (mm, before the surface offset), or None.
+    X
+        ``(T, 21, 3)`` the points from :func:`fuse_points`.
+    used
+        ``(T, 21, V)`` bool: the views each point was fused from (observed and not rejected).
+    depth_used
+        ``(T, 21)`` bool: the depth residual took part.
+    lengths
+        ``(B,)`` bone lengths in the units of ``X`` (:func:`bone_lengths`).
+
+    Returns
+    -------
+    ``(T, 21, 3)`` the refined points and ``(T, 21)`` their RMS reprojection error over the views used
+    (px; NaN where the point did not take part).
+    """
+    V = len(rig)
+    check_shape("px", px, (V, "T", 21, 2))
+    T = px.shape[1]
+    check_shape("X", X, (T, 21, 3))
+    check_shape("used", used, (T, 21, V))
+    check_shape("lengths", lengths, (len(HAND_BONES),))
+    check_shape("depth_used", depth_used, (T, 21))
+    if depth_mm is not None:
+        check_shape("depth_mm", depth_mm, (T, 21))
+    X_out, reproj = np.empty_like(X, dtype=float), np.empty((T, 21))
+    for a in range(0, T, BONE_CHUNK):  # frames are independent given the lengths; chunks bound the (T, 63, 63) systems' memory
+        b = min(T, a + BONE_CHUNK)
+        d = None if depth_mm is None else depth_mm[a:b]
+        X_out[a:b], reproj[a:b] = _refine_bones_chunk(rig, px[:, a:b], d, X[a:b], used[a:b], depth_used[a:b], lengths, options)
+    return X_out, reproj
+
+
+BONE_CHUNK = 512  # frames per batched solve in refine_bones (about 16 MB per system matrix block)
+
+
+def _refine_bones_chunk(rig, px, depth_mm, X, used, depth_used, lengths, options):
+    V, T = px.shape[:2]
+    N = T * 21
+    xy = np.nan_to_num(np.moveaxis(normalise_views(rig, px.reshape(V, N, 2)), 0, 1))  # (N, V, 2)
+    mask = used.reshape(N, V)
+    active = (mask.sum(axis=1) >= 2) & np.all(np.isfinite(X.reshape(N, 3)), axis=1)
+    mask = mask & active[:, None]
+    depth = np.zeros(N) if depth_mm is None else np.nan_to_num(np.asarray(depth_mm, float).reshape(N) + options.depth_offset_mm)
+    depth_on = depth_used.reshape(N) & active
+    Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in rig])
+    focal = np.array([[c.K[0, 0], c.K[1, 1]] for c in rig])
+    lam, w = options.depth_weight, options.bone_weight
+    act = active.reshape(T, 21)
+    i, j = HAND_BONES[:, 0], HAND_BONES[:, 1]
+    eye21 = np.eye(63)
+
+    def evaluate(Xf):
+        r, J = _residuals(np.nan_to_num(Xf.reshape(N, 3)), Rt, focal, xy, mask, depth, depth_on, lam)
+        rb, Jb = _bone_terms(Xf, lengths, act, w)
+        cost = np.sum((r * r).reshape(T, 21, -1), axis=(1, 2)) + np.sum(rb * rb, axis=1)
+        return r, J, rb, Jb, cost
+
+    Xf = np.where(act[..., None], X, 0.0)
+    r, J, rb, Jb, cost = evaluate(Xf)
+    mu = np.full(T, 1e-3)
+    for _ in range(options.iterations):
+        Hp = np.matmul(J.transpose(0, 2, 1), J).reshape(T, 21, 3, 3)
+        gp = np.matmul(J.transpose(0, 2, 1), r[..., None])[..., 0].reshape(T, 21, 3)
+        H = np.zeros((T, 21, 21, 3, 3))
+        a = np.arange(21)
+        H[:, a, a] = Hp
+        outer = Jb[..., :, None] * Jb[..., None, :]  # (T, B, 3, 3)
+        np.add.at(H, (slice(None), i, i), outer)
+        np.add.at(H, (slice(None), j, j), outer)
+        np.add.at(H, (slice(None), i, j), -outer)
+        np.add.at(H, (slice(None), j, i), -outer)
+        g = gp.copy()
+        np.add.at(g, (slice(None), j), Jb * rb[..., None])
+        np.add.at(g, (slice(None), i), -Jb * rb[..., None])
+        H = H.transpose(0, 1, 3, 2, 4).reshape(T, 63, 63)
+        fixed = np.repeat(~act, 3, axis=1)  # (T, 63): joints that do not take part get an identity block
+        H = np.where(fixed[:, :, None] | fixed[:, None, :], 0.0, H) + fixed[:, :, None] * eye21[None]
+        g = np.where(fixed, 0.0, g.reshape(T, 63))
+        diag = np.einsum("tii->ti", H)
+        damp = H + mu[:, None, None] * (diag[:, :, None] * eye21[None] + 1e-12 * eye21[None])
+        step = -np.linalg.solve(damp, g[..., None])[..., 0].reshape(T, 21, 3)
+        Xn = Xf + step
+        rn, Jn, rbn, Jbn, cn = evaluate(Xn)
+        better = np.isfinite(cn) & (cn <= cost)
+        Xf[better], cost[better], rb[better], Jb[better] = Xn[better], cn[better], rbn[better], Jbn[better]
+        pts = np.repeat(better, 21)
+        r[pts], J[pts] = rn[pts], Jn[pts]
+        mu = np.where(better, mu / 3, mu * 4)
+    out = np.where(act[..., None], Xf, X)
+    err = _view_errors(out.reshape(N, 3), Rt, focal, xy, mask)
+    n = mask.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        reproj = np.where(n > 0, np.sqrt(np.where(mask, err**2, 0.0).sum(axis=1) / n), np.nan).reshape(T, 21)
+    return out, reproj

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 from analysis import depth as depth_step
 from analysis import keypoints2d
 from analysis.context import StepContext
-from analysis.fusion import REASONS, FusionOptions, fuse_points
+from analysis.fusion import OK, REASONS, FusionOptions, bone_lengths, fuse_points, refine_bones
 from analysis.hands import steady_chirality
 from analysis.smoothing import smooth
 from recorder.errors import SessionError
@@ -59,6 +59,13 @@ def fuse_session(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options:
         "depth_used": f.depth_used.reshape(T, H, 21),
         "reason": f.reason.reshape(T, H, 21),
     }
+    if options.bone_weight > 0:
+        used = (np.all(np.isfinite(flat), axis=2).T & ~f.rejected).reshape(T, H, 21, V)
+        multi = np.where(((out["reason"] == OK) & (out["n_views"] >= 2))[..., None], out["X"], np.nan)
+        for h in range(H):  # a slot keeps its hand over time (keypoints2d), so it has one set of bone lengths
+            hd = None if depth_mm is None else depth_mm[:, h]
+            out["X"][:, h], reproj = refine_bones(rig, px[:, :, h], hd, out["X"][:, h], used[:, h], out["depth_used"][:, h], bone_lengths(multi[:, h]), options)
+            out["reproj_px"][:, h] = np.where(np.isfinite(reproj), reproj, out["reproj_px"][:, h])
     if H > 1:
         order = np.argsort(-np.nan_to_num(steady_chirality(out["X"]), nan=0.0), axis=1, kind="stable")  # (T, H)
         rows = np.arange(T)[:, None]
@@ -120,6 +127,7 @@ def run_fusion(ctx: StepContext) -> list[str]:
         depth_weight=s.fusion.depth_weight,
         outlier_px=s.fusion.outlier_px,
         disagree_px=s.fusion.disagree_px,
+        bone_weight=s.fusion.bone_weight,
         depth_offset_mm=s.depth.surface_offset_mm,
         use_depth=bool(np.isfinite(depth).any()),
     )
@@ -129,11 +137,15 @@ def run_fusion(ctx: StepContext) -> list[str]:
     valid = np.all(np.isfinite(fused["X"]), axis=-1)
     counts = {r: int((fused["reason"] == i).sum()) for i, r in enumerate(REASONS)}
     hands = "" if valid.shape[1] == 1 else f" ({valid.shape[1]} hand slots, slot 0 = right hand by chirality)"
+    palm = np.linalg.norm(fused["X"][:, 0, 9] - fused["X"][:, 0, 0], axis=-1)
+    palm = palm[np.isfinite(palm)]
+    steadiness = f"{100 * palm.std() / palm.mean():.1f}%" if palm.size > 1 else "-"
     return [
         f"{valid.mean() * 100:.1f}% of joints fused over {valid.shape[0]} frame sets{hands}; "
         f"median reprojection {_nanmedian(fused['reproj_px']):.2f} px (2+ views); "
         f"depth used for {100 * fused['depth_used'].mean():.1f}%",
         "  " + ", ".join(f"{k}: {v}" for k, v in counts.items()),
+        f"  bone-length prior weight {options.bone_weight:g} (settings.fusion.bone_weight); wrist to middle MCP varies by {steadiness} (CV, hand 0)",
     ]
 
 

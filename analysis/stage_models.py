@@ -237,16 +237,26 @@ def _balance(split: Path, target: int) -> None:
             os.link(f, folder / f"{f.stem}_dup{i}{f.suffix}")
 
 
-def _start_from(state: dict) -> Callable:
-    """An ultralytics callback that copies ``state`` (a state dict, e.g. the single model's) into the
-    model being trained, every tensor whose name and shape match (all but the new class layer)."""
+HEAD = "model.9.linear."  # yolov8n-cls's class layer: weight (classes, 1280), bias (classes,)
+
+
+def _start_from(state: dict, classes: list[int]) -> Callable:
+    """An ultralytics callback that copies ``state`` (a state dict, e.g. the single model's, whose class
+    layer's rows are ``classes``) into the model being trained: every tensor whose name and shape
+    match, and of the class layer the rows of the stages the new model classifies. A cell of a group
+    then starts as the single model restricted to its stages, and training specialises it from there."""
 
     def callback(trainer) -> None:
         own = trainer.model.state_dict()
         keep = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+        names = trainer.model.names
+        rows = [classes.index(int(names[i].removeprefix("stage"))) for i in range(len(names))]
+        for k in (HEAD + "weight", HEAD + "bias"):
+            if k in state and k in own and k not in keep and state[k].shape[1:] == own[k].shape[1:]:
+                keep[k] = state[k][rows]
         trainer.model.load_state_dict(keep, strict=False)
         trainer.ema.ema.load_state_dict(keep, strict=False)
-        logger.info("started from the base model: %d of %d tensors", len(keep), len(own))
+        logger.info("started from the base model: %d of %d tensors (class rows %s)", len(keep), len(own), rows)
 
     return callback
 
@@ -352,7 +362,7 @@ def train_stage_models(
                 target = str(_detection_cell(data, stages, written))
             model = YOLO(str(weights) if weights is not None else TASKS[task])
             if init is not None:
-                model.add_callback("on_pretrain_routine_end", _start_from(init))
+                model.add_callback("on_pretrain_routine_end", _start_from(*init))
             t0 = time.perf_counter()
             result = model.train(
                 data=target, epochs=n_epochs, imgsz=imgsz, batch=batch, device=device, amp=device != "cpu", workers=0, project=str(tmp / "runs"),
@@ -374,7 +384,8 @@ def train_stage_models(
 
         base = None
         if mode == "group" and group_init:
-            base, info = fit("base", list(range(1, n_stages + 1)), epochs, None)
+            state, info = fit("base", list(range(1, n_stages + 1)), epochs, None)
+            base = (state, info["classes"])
             manifest["base_model"] = {**info, "note": "a single model over all stages; every cell starts from its weights"}
         for done, (cell, stages) in enumerate(plan.items()):
             state, info = fit(f"cell{cell}", stages, cell_epochs if base is not None else epochs, base)

@@ -72,6 +72,7 @@ class FusionSettings:
     depth_weight: float = _setting(0.2, "weight lambda of the Kinect depth residual in mm against pixels (thesis: 0.2)", min=0.0)
     outlier_px: float = _setting(15.0, "drop a view whose reprojection error exceeds this while 2 views remain (px)", min=0.0, min_exclusive=True)
     disagree_px: float = _setting(25.0, "reject a point whose remaining views still miss it by more than this (px)", min=0.0, min_exclusive=True)
+    bone_weight: float = _setting(0.3, "bone-length prior: px of reprojection error that 1% of a bone's length off its session median costs (0: off)", min=0.0)
 
 
 @dataclass(frozen=True)

@@ -126,3 +126,55 @@ def test_long_gaps_stay_nan_and_are_flagged() -> None:
 def test_smoothing_keeps_shape(method: str) -> None:
     X = np.random.default_rng(0).normal(size=(30, 21, 3))
     assert smooth(X, method, 5, 5)[0].shape == X.shape
+
+
+@pytest.fixture(scope="module")
+def sim_hand() -> np.ndarray:
+    """``(T, 21, 3)`` true joints of the simulator's right hand (its bones keep their lengths)."""
+    from recorder.config import load_procedure
+    from recorder.sim.motion import OperatorStyle, build_timeline, hand_joints
+    from recorder.sim.scene import Station
+
+    proc = load_procedure()
+    station = Station.build(proc, np.random.default_rng(0))
+    timeline = build_timeline(proc, station, OperatorStyle.sample(2), "none", np.random.default_rng(1))
+    return hand_joints(timeline, np.arange(0.0, min(timeline.duration, 30.0), 0.1))
+
+
+def _bone_cv(X: np.ndarray) -> np.ndarray:
+    from analysis.fusion import HAND_BONES
+
+    d = np.linalg.norm(X[:, HAND_BONES[:, 1]] - X[:, HAND_BONES[:, 0]], axis=-1)
+    return np.nanstd(d, axis=0) / np.nanmean(d, axis=0)
+
+
+def test_bone_prior_keeps_an_exact_hand_and_steadies_a_noisy_one(sim_hand, monkeypatch) -> None:
+    from analysis.fusion import HAND_BONES, bone_lengths, refine_bones
+    from analysis.keypoints3d import fuse_session
+
+    T = len(sim_hand)
+    assert _bone_cv(sim_hand).max() < 1e-6  # the simulator's bones are rigid
+    truth_len = np.linalg.norm(sim_hand[0, HAND_BONES[:, 1]] - sim_hand[0, HAND_BONES[:, 0]], axis=-1)
+    px = np.stack([project(c, sim_hand.reshape(-1, 3)).reshape(T, 21, 2) for c in RIG])  # (V, T, 21, 2)
+    exact, reproj = refine_bones(
+        RIG, px, None, sim_hand, np.ones((T, 21, len(RIG)), bool), np.zeros((T, 21), bool), bone_lengths(sim_hand), FusionOptions(bone_weight=1.0)
+    )
+    assert np.abs(exact - sim_hand).max() < 1e-9 and np.nanmax(reproj) < 1e-6  # the truth is the optimum: nothing moves
+    rng = np.random.default_rng(3)
+    noisy = px + rng.normal(0, 2.0, px.shape)
+    noisy[1, :, 7] = np.nan  # joint 7 seen by two views only
+    noisy[1:, 5, 3] = np.nan  # one view only: not fused, must stay NaN
+    free = fuse_session(RIG, noisy[:, :, None], None, FusionOptions(use_depth=False))["X"][:, 0]
+    prior = fuse_session(RIG, noisy[:, :, None], None, FusionOptions(use_depth=False, bone_weight=1.0))
+    X = prior["X"][:, 0]
+    assert np.isnan(X[5, 3]).all() and np.isnan(free[5, 3]).all()
+    np.testing.assert_allclose(bone_lengths(free), truth_len, atol=1e-3)  # the session's own lengths (within 1 mm), so the scale is the views'
+    assert np.all(_bone_cv(X) < _bone_cv(free))
+    err_free, err_prior = (np.nanmedian(np.linalg.norm(Y - sim_hand, axis=-1)) for Y in (free, X))
+    assert err_prior < err_free
+    assert np.nanmedian(prior["reproj_px"]) < 3.0  # still agrees with the images (2 px noise)
+    monkeypatch.setattr("analysis.fusion.BONE_CHUNK", 7)  # solved in chunks of frames: the same result
+    chunked = fuse_session(RIG, noisy[:, :, None], None, FusionOptions(use_depth=False, bone_weight=1.0))
+    np.testing.assert_array_equal(chunked["X"], prior["X"])
+    with pytest.raises(ValueError, match="lengths"):
+        refine_bones(RIG, px, None, sim_hand, np.ones((T, 21, 3), bool), np.zeros((T, 21), bool), np.ones(5), FusionOptions(bone_weight=1.0))

@@ -77,11 +77,18 @@ def test_cells_start_from_the_base_models_weights() -> None:
     base = ClassificationModel("yolov8n-cls.yaml", nc=6, verbose=False)
     cell = ClassificationModel("yolov8n-cls.yaml", nc=3, verbose=False)
     ema = ClassificationModel("yolov8n-cls.yaml", nc=3, verbose=False)
-    _start_from(base.state_dict())(SimpleNamespace(model=cell, ema=SimpleNamespace(ema=ema)))
+    cell.names = ema.names = {0: "stage3", 1: "stage4", 2: "stage5"}  # ultralytics names the classes after the dataset's folders
+    _start_from(base.state_dict(), [1, 2, 3, 4, 5, 6])(SimpleNamespace(model=cell, ema=SimpleNamespace(ema=ema)))
     b, c, e = base.state_dict(), cell.state_dict(), ema.state_dict()
     same = [k for k in c if c[k].shape == b[k].shape]
-    assert len(same) == len(c) - 2  # all but the new class layer's weight and bias
+    assert len(same) == len(c) - 2  # all but the class layer's weight and bias
     assert all(torch.equal(c[k], b[k]) and torch.equal(e[k], b[k]) for k in same)
+    for k in ("model.9.linear.weight", "model.9.linear.bias"):  # the class layer: the base's rows of stages 3, 4, 5
+        assert torch.equal(c[k], b[k][2:5]) and torch.equal(e[k], b[k][2:5])
+    x = torch.rand(4, 3, 64, 64)
+    base.eval(), cell.eval()
+    with torch.no_grad():  # so the cell starts as the base model restricted to its stages
+        torch.testing.assert_close(cell(x)[0].argmax(1), base(x)[0][:, 2:5].argmax(1))
 
 
 def test_consensus_and_state_machine() -> None:

@@ -114,8 +114,9 @@ def accuracy_table(data: FusionBenchData, window: int = 5, max_gap: int = 5, bon
     return rows
 
 
-def speed(data: FusionBenchData, n_loop: int = 1500) -> dict:
-    """Batched solver vs a per-point ``least_squares`` loop on the same points and objective."""
+def speed(data: FusionBenchData, n_loop: int = 1500, bone_weight: float = 0.3) -> dict:
+    """Batched solver vs a per-point ``least_squares`` loop on the same points and objective; and the
+    whole fusion with the bone-length prior (``bone_weight``), in frame sets per second."""
     rig = data.rig
     V, T = data.px.shape[:2]
     px = data.px.reshape(V, T * 21, 2)
@@ -158,7 +159,15 @@ def speed(data: FusionBenchData, n_loop: int = 1500) -> dict:
     loop_X = np.array([solve_one(i) for i in range(len(ok))])
     loop_s = time.perf_counter() - t0
     n_all = len(depth)
+    from analysis.keypoints3d import fuse_session
+
+    t0 = time.perf_counter()
+    fuse_session(rig, data.px[:, :, None], data.depth_mm[:, None], FusionOptions(bone_weight=bone_weight))
+    bones_s = time.perf_counter() - t0
     return {
+        "bone_weight": bone_weight,
+        "with_bones_frame_sets_per_s": T / bones_s,
+        "frame_sets": T,
         "points": n_all,
         "batched_points_per_s": n_all / batched_s,
         "loop_points": len(ok),
@@ -228,6 +237,10 @@ def fusion_lines(result: dict) -> list[str]:
         f"speed: batched {s['batched_points_per_s']:,.0f} joint-points/s over {s['points']:,} points; per-point least_squares loop "
         f"{s['loop_points_per_s']:,.0f} points/s over {s['loop_points']:,}; median error {s['batched_median_mm']:.2f} vs {s['loop_median_mm']:.2f} mm "
         f"(max difference {s['max_difference_mm']:.3f} mm)"
+    )
+    lines.append(
+        f"with the bone-length prior (weight {s['bone_weight']:g}, every joint of a frame set solved together): "
+        f"{s['with_bones_frame_sets_per_s']:,.0f} frame sets/s over {s['frame_sets']:,} frame sets"
     )
     for view, ms in result.get("mediapipe_ms", {}).items():
         lines.append(f"mediapipe: {view}: {ms:.1f} ms/frame")

@@ -294,6 +294,7 @@ def train_stage_models(
     device: str = "cpu",
     group_init: bool = False,
     cell_epochs: int = 3,
+    base_model: Path | None = None,
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
@@ -303,7 +304,9 @@ def train_stage_models(
     sessions). A ``group`` with ``group_init`` first trains a single model over all stages for
     ``epochs`` and starts every cell from its weights for ``cell_epochs`` more: each cell then
     specialises features learnt from every stage's images, instead of learning from the third of
-    them it covers (better per-view precision and recall, a worse timeline: README).
+    them it covers, and its class layer starts from the single model's rows of its stages.
+    ``base_model`` (a folder of a trained single classifier of the same task, size and crop box)
+    is such a start without training it again.
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -316,7 +319,10 @@ def train_stage_models(
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
+    if base_model is not None and mode != "group":
+        raise AsmcheckError(None, "--base-model starts the cells of a group: use it with --mode group")
     n_stages = len(procedure.stages)
+    given = None if base_model is None else _load_base(Path(base_model), task, imgsz, margin_m, height_m, n_stages)
     plan = cells(n_stages, mode)
     train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride, n_stages)]
     val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride, n_stages)]
@@ -382,8 +388,10 @@ def train_stage_models(
             }
             return model.model.float().state_dict(), info
 
-        base = None
-        if mode == "group" and group_init:
+        base = given
+        if given is not None:
+            manifest["base_model"] = {"folder": str(base_model), "note": "a trained single model; every cell starts from its weights"}
+        elif mode == "group" and group_init:
             state, info = fit("base", list(range(1, n_stages + 1)), epochs, None)
             base = (state, info["classes"])
             manifest["base_model"] = {**info, "note": "a single model over all stages; every cell starts from its weights"}
@@ -395,6 +403,24 @@ def train_stage_models(
                 progress(done + 1, len(plan))
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
     return manifest
+
+
+def _load_base(folder: Path, task: str, imgsz: int, margin_m: float, height_m: float, n_stages: int) -> tuple[dict, list[int]]:
+    """The state dict and class stages of a trained single model that group cells start from; it must
+    see what they see (task, input size, crop box, stages)."""
+    import torch
+
+    path = folder / MANIFEST
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise AsmcheckError(path, f"cannot be read as a model manifest ({e}): --base-model needs a folder from `asmcheck train stages --mode single`") from None
+    want = {"mode": "single", "task": task, "imgsz": imgsz, "stages": n_stages, "roi": {"margin_m": margin_m, "height_m": height_m}}
+    wrong = [f"{k} {m.get(k)!r} (expected {v!r})" for k, v in want.items() if m.get(k) != v]
+    if wrong:
+        raise AsmcheckError(path, "--base-model does not match this training: " + ", ".join(wrong))
+    info = m["cells"]["0"]
+    return torch.load(folder / info["file"], map_location="cpu", weights_only=True), [int(c) for c in info["classes"]]
 
 
 class StageModels:

@@ -787,7 +787,11 @@ def train_stages(
     from_single: Annotated[
         bool, typer.Option("--from-single", help="Group: first train a single model for --epochs, then start every cell from it for --cell-epochs.")
     ] = False,
-    cell_epochs: Annotated[int, typer.Option(help="With --from-single: epochs of each cell.")] = 3,
+    cell_epochs: Annotated[int, typer.Option(help="With --from-single or --base-model: epochs of each cell.")] = 3,
+    base_model: Annotated[
+        Path | None,
+        typer.Option(help="Group: start every cell from this trained single model (a folder from --mode single) instead of training one.", show_default=False),
+    ] = None,
     procedure: ProcedureOpt = None,
 ) -> None:
     """Train the stage models (offline, from ultralytics' packaged yaml); writes OUT/model_<id>.pt and OUT/manifest.json.
@@ -815,6 +819,7 @@ def train_stages(
             device=device,
             group_init=from_single,
             cell_epochs=cell_epochs,
+            base_model=base_model,
         )
     for cell, info in manifest["cells"].items():
         metric = f"val top-1 {info['val_top1']:.3f}" if "val_top1" in info else f"val mAP50 {info['val_map50']:.3f}"

@@ -178,3 +178,19 @@ def test_bone_prior_keeps_an_exact_hand_and_steadies_a_noisy_one(sim_hand, monke
     np.testing.assert_array_equal(chunked["X"], prior["X"])
     with pytest.raises(ValueError, match="lengths"):
         refine_bones(RIG, px, None, sim_hand, np.ones((T, 21, 3), bool), np.zeros((T, 21), bool), np.ones(5), FusionOptions(bone_weight=1.0))
+
+
+def test_fusion_benchmark_on_a_small_simulated_session(tmp_path) -> None:
+    from analysis.bench import accuracy_table, fusion_lines, prepare, speed
+    from recorder.sim.station import SimOptions, simulate_session
+
+    path = simulate_session(tmp_path / "s", SimOptions(seed=5, operator=1, scale=0.25, fps=3.0, duration_s=15.0)).path
+    data = prepare(path, 2.0, 0.05, 0)
+    rows = accuracy_table(data, bone_weights=(1.0,))
+    by = {r["variant"]: r for r in rows}
+    assert list(by)[:4] == ["DLT", "DLT + LM", "DLT + LM + depth", "DLT + LM + depth + bone lengths, weight 1"]
+    assert by["DLT + LM + depth + bone lengths, weight 1"]["none"][0] < by["DLT + LM + depth"]["none"][0]  # the prior helps on rigid true bones
+    result = {"session": str(path), "noise_px": 2.0, "missing": 0.05, "accuracy": rows, "speed": speed(data, n_loop=20)}
+    assert result["speed"]["max_difference_mm"] < 0.01  # the per-point loop solves the same objective
+    lines = fusion_lines(result)
+    assert lines[-1].startswith("summary: batched fusion") and any("with the bone-length prior (weight 0.3" in ln for ln in lines)

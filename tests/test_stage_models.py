@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,11 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64)
     with pytest.raises(AsmcheckError, match="need more than 1 session"):
         train_stage_models(tiny_sessions[:1], tmp_path / "x", proc)
+    with pytest.raises(AsmcheckError, match=re.escape("does not match this training: mode 'group' (expected 'single'), imgsz 64 (expected 128)")):
+        train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="group", base_model=tmp_path / "group")  # a single model is the start
+    with pytest.raises(AsmcheckError, match="use it with --mode group"):
+        train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="single", base_model=tmp_path / "group")
+    assert not (tmp_path / "y").exists()
 
 
 def test_cells_start_from_the_base_models_weights() -> None:

@@ -62,7 +62,7 @@ def test_views_are_matched_and_right_hand_comes_first(right_hand) -> None:
     keep[2, 5] = False
     np.testing.assert_allclose(np.where(keep[..., None, None], matched, 0), np.where(keep[..., None, None], px, 0), atol=1e-9)
     assert dropped.sum() == 1 and dropped[2, 5].sum() == 1  # only the stray detection is dropped
-    fused = fuse_session(RIG, matched, None, FusionOptions(use_depth=False))
+    fused = fuse_session(RIG, matched, None, FusionOptions(use_depth=False, bone_weight=0.3))  # the bone prior per slot, as the pipeline runs it
     err_right = np.nanmedian(np.linalg.norm(fused["X"][:, 0] - right, axis=-1))
     err_left = np.nanmedian(np.linalg.norm(fused["X"][:, 1] - left, axis=-1))
     assert err_right < 1e-6 and err_left < 1e-6  # slot 0 is the right hand after fusion

@@ -16,6 +16,8 @@ that saw different things: one of them found the wrong hand or mislabelled a joi
 One view plus valid depth: back-projection. Otherwise NaN, with the reason.
 
 Everything is one batched computation over all points: no Python loop over points.
+:func:`refine_bones` then optionally solves every frame's 21 joints together, adding a prior that
+keeps each bone (:data:`HAND_BONES`) near its length over the session.
 """
 
 from __future__ import annotations
@@ -368,7 +370,7 @@ def _refine_bones_chunk(rig, px, depth_mm, X, used, depth_used, lengths, options
     lam, w = options.depth_weight, options.bone_weight
     act = active.reshape(T, 21)
     i, j = HAND_BONES[:, 0], HAND_BONES[:, 1]
-    eye21 = np.eye(63)
+    eye = np.eye(63)
 
     def evaluate(Xf):
         r, J = _residuals(np.nan_to_num(Xf.reshape(N, 3)), Rt, focal, xy, mask, depth, depth_on, lam)
@@ -395,10 +397,10 @@ def _refine_bones_chunk(rig, px, depth_mm, X, used, depth_used, lengths, options
         np.add.at(g, (slice(None), i), -Jb * rb[..., None])
         H = H.transpose(0, 1, 3, 2, 4).reshape(T, 63, 63)
         fixed = np.repeat(~act, 3, axis=1)  # (T, 63): joints that do not take part get an identity block
-        H = np.where(fixed[:, :, None] | fixed[:, None, :], 0.0, H) + fixed[:, :, None] * eye21[None]
+        H = np.where(fixed[:, :, None] | fixed[:, None, :], 0.0, H) + fixed[:, :, None] * eye[None]
         g = np.where(fixed, 0.0, g.reshape(T, 63))
         diag = np.einsum("tii->ti", H)
-        damp = H + mu[:, None, None] * (diag[:, :, None] * eye21[None] + 1e-12 * eye21[None])
+        damp = H + mu[:, None, None] * (diag[:, :, None] * eye[None] + 1e-12 * eye[None])
         step = -np.linalg.solve(damp, g[..., None])[..., 0].reshape(T, 21, 3)
         Xn = Xf + step
         rn, Jn, rbn, Jbn, cn = evaluate(Xn)

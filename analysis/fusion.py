@@ -314,7 +314,8 @@ def refine_bones(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, X: np.nd
     where ``L_b`` is the bone's length over the session: a bone 1% longer or shorter than usual costs
     like ``bone_weight`` px of reprojection error (relative, so it does not depend on the rig's units).
     Levenberg-Marquardt over the 63 coordinates of each frame, batched over frames. Only the joints
-    fused from two or more views take part; the others are returned unchanged.
+    fused from two or more views take part; the others are returned unchanged, and so is a joint that
+    the prior would move to where one of its views misses it by more than ``disagree_px``.
 
     Parameters
     ----------
@@ -411,6 +412,10 @@ def _refine_bones_chunk(rig, px, depth_mm, X, used, depth_used, lengths, options
         mu = np.where(better, mu / 3, mu * 4)
     out = np.where(act[..., None], Xf, X)
     err = _view_errors(out.reshape(N, 3), Rt, focal, xy, mask)
+    # the prior must not move a point to where one of its views misses it by more than disagree_px: keep those as fused
+    off = (np.nanmax(np.where(mask, err, -1.0), axis=1) > options.disagree_px).reshape(T, 21)
+    out[off] = X[off]
+    err[off.reshape(N)] = _view_errors(X.reshape(N, 3)[off.reshape(N)], Rt, focal, xy[off.reshape(N)], mask[off.reshape(N)])
     n = mask.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         reproj = np.where(n > 0, np.sqrt(np.where(mask, err**2, 0.0).sum(axis=1) / n), np.nan).reshape(T, 21)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import pickle
 import shutil
 import tempfile
 import time
@@ -304,7 +305,7 @@ def train_stage_models(
     sessions). A ``group`` with ``group_init`` first trains a single model over all stages for
     ``epochs`` and starts every cell from its weights for ``cell_epochs`` more: each cell then
     specialises features learnt from every stage's images, instead of learning from the third of
-    them it covers, and its class layer starts from the single model's rows of its stages.
+    them it covers, and (classify) its class layer starts from the single model's rows of its stages.
     ``base_model`` (a folder of a trained single classifier of the same task, size and crop box)
     is such a start without training it again.
     """
@@ -321,6 +322,8 @@ def train_stage_models(
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
     if base_model is not None and mode != "group":
         raise AsmcheckError(None, "--base-model starts the cells of a group: use it with --mode group")
+    if base_model is not None and group_init:
+        raise AsmcheckError(None, "--from-single trains the model the cells start from, --base-model names one: use one of them")
     n_stages = len(procedure.stages)
     given = None if base_model is None else _load_base(Path(base_model), task, imgsz, margin_m, height_m, n_stages)
     plan = cells(n_stages, mode)
@@ -419,8 +422,15 @@ def _load_base(folder: Path, task: str, imgsz: int, margin_m: float, height_m: f
     wrong = [f"{k} {m.get(k)!r} (expected {v!r})" for k, v in want.items() if m.get(k) != v]
     if wrong:
         raise AsmcheckError(path, "--base-model does not match this training: " + ", ".join(wrong))
-    info = m["cells"]["0"]
-    return torch.load(folder / info["file"], map_location="cpu", weights_only=True), [int(c) for c in info["classes"]]
+    try:
+        info = m["cells"]["0"]
+        classes = [int(c) for c in info["classes"]]
+        state = torch.load(folder / info["file"], map_location="cpu", weights_only=True)
+    except (KeyError, TypeError, ValueError) as e:
+        raise AsmcheckError(path, f"does not describe a single model's weights ({type(e).__name__}: {e})") from None
+    except (OSError, RuntimeError, pickle.UnpicklingError) as e:
+        raise AsmcheckError(folder / info["file"], f"cannot be loaded as weights ({e})") from None
+    return state, classes
 
 
 class StageModels:

@@ -69,6 +69,13 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="group", base_model=tmp_path / "group")  # a single model is the start
     with pytest.raises(AsmcheckError, match="use it with --mode group"):
         train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="single", base_model=tmp_path / "group")
+    with pytest.raises(AsmcheckError, match="use one of them"):
+        train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="group", base_model=tmp_path / "group", group_init=True)
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "manifest.json").write_text('{"mode": "single", "task": "classify", "imgsz": 128, "stages": 6, "roi": {"margin_m": 0.015, "height_m": 0.1}}')
+    with pytest.raises(AsmcheckError, match="does not describe a single model's weights"):
+        train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="group", base_model=broken)
     assert not (tmp_path / "y").exists()
 
 

@@ -21,6 +21,7 @@ from scipy.optimize import least_squares
 
 from analysis.depth import sample_depth
 from analysis.fusion import FusionOptions, fuse_points, normalise_views
+from analysis.keypoints3d import fuse_session
 from analysis.smoothing import smooth
 from analysis.sync import match_frame_sets
 from recorder.rig import reorder_rig
@@ -75,7 +76,6 @@ def _errors(X: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def _fuse(data: FusionBenchData, views: list[int], options: FusionOptions) -> np.ndarray:
-    from analysis.keypoints3d import fuse_session
     from recorder.rig import Rig
 
     rig = Rig(tuple(data.rig.cameras[v] for v in views), data.rig.world_camera)
@@ -159,8 +159,6 @@ def speed(data: FusionBenchData, n_loop: int = 1500, bone_weight: float = 0.3) -
     loop_X = np.array([solve_one(i) for i in range(len(ok))])
     loop_s = time.perf_counter() - t0
     n_all = len(depth)
-    from analysis.keypoints3d import fuse_session
-
     t0 = time.perf_counter()
     fuse_session(rig, data.px[:, :, None], data.depth_mm[:, None], FusionOptions(bone_weight=bone_weight))
     bones_s = time.perf_counter() - t0

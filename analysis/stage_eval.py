@@ -2,10 +2,12 @@
 
 Per session: every view's fixture crop at every frame set; the truth is the simulator's stage of
 the reference stream's frame. Reported: per-stage precision and recall and the confusion matrix of
-per-view predictions (for a group, the cell centred on the true stage classifies), the stage
-timeline accuracy after consensus and the stability filter, and the delay of each true transition
-(signed, frame sets from the true change to the transition's dated onset; a transition farther than
-``DETECT_WINDOW`` is no detection, and every transition not matched to a true change is extra).
+per-view predictions (for a group, the cell centred on the true stage classifies), the accuracy of
+each view, the stage timeline accuracy after consensus and the stability filter, and the delay of
+each true transition (signed, frame sets from the true change to the transition's dated onset; a
+transition farther than ``DETECT_WINDOW`` is no detection, and every transition not matched to a
+true change is extra), also listed by transition, so a part that stays hidden shows as one late
+transition.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ class SessionEval:
     active: np.ndarray  # (T,)
     transitions: list[dict]
     true_changes: list[tuple[int, int]]  # (set index, new stage)
+    views: list[str]  # the colour streams, in the order of ``per_view``'s rows
 
 
 def evaluate_session(models: StageModels, session_path: Path, procedure: Procedure, settings: StageSettings) -> SessionEval:
@@ -75,11 +78,12 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
         cons = {k: consensus(p, settings.consensus) for k, p in preds.items()}
         timeline = run_state_machine(sequence_lookup(cons), T, settings.n_stable, "group")
     changes = [(int(t), int(truth[t])) for t in np.flatnonzero(np.diff(truth)) + 1]
-    return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes)
+    return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes, views)
 
 
 def summarise(results: list[SessionEval], n_stages: int) -> dict:
-    """Precision, recall, confusion, timeline accuracy, transition delays over sessions."""
+    """Precision, recall, confusion, accuracy per view, timeline accuracy, transition delays (all, and
+    by transition ``"k->k+1"``) over sessions."""
     truth = np.concatenate([np.repeat(r.truth[None], r.per_view.shape[0], axis=0).ravel() for r in results])
     pred = np.concatenate([r.per_view.ravel() for r in results])
     conf = np.zeros((n_stages, n_stages), int)
@@ -89,18 +93,25 @@ def summarise(results: list[SessionEval], n_stages: int) -> dict:
         precision = np.diag(conf) / conf.sum(axis=0)
     adjacent = sum(conf[i, j] for i in range(n_stages) for j in range(n_stages) if abs(i - j) == 1) / conf.sum()
     active_ok = np.concatenate([r.active == r.truth for r in results])
-    delays, missed, false = [], 0, 0
+    right: dict[str, list[np.ndarray]] = {}
+    for r in results:
+        for v, name in enumerate(r.views):
+            right.setdefault(name, []).append(r.per_view[v] == r.truth)
+    delays, by_transition, missed, false = [], {}, 0, 0
     for r in results:
         used = set()
         for t, stage in r.true_changes:
             near = [(abs(tr["set_index"] - t), i) for i, tr in enumerate(r.transitions) if tr["to"] == stage and i not in used]
             near = [x for x in near if x[0] <= DETECT_WINDOW]
+            key = f"{int(r.truth[t - 1])}->{stage}"
             if near:
                 i = min(near)[1]
                 used.add(i)
                 delays.append(r.transitions[i]["set_index"] - t)
+                by_transition.setdefault(key, []).append(delays[-1])
             else:
                 missed += 1
+                by_transition.setdefault(key, []).append(None)
         false += len(r.transitions) - len(used)
     return {
         "confusion": conf.tolist(),
@@ -109,8 +120,10 @@ def summarise(results: list[SessionEval], n_stages: int) -> dict:
         "macro_precision": float(np.nanmean(precision)),
         "macro_recall": float(np.nanmean(recall)),
         "adjacent_confusion": float(adjacent),
+        "view_accuracy": {name: float(np.concatenate(ok).mean()) for name, ok in right.items()},
         "timeline_accuracy": float(active_ok.mean()),
         "transition_delays": delays,
+        "delays_by_transition": by_transition,
         "missed_transitions": missed,
         "extra_transitions": false,
     }
@@ -127,10 +140,16 @@ def eval_lines(name: str, s: dict) -> list[str]:
     lines.append("  confusion (rows: truth, columns: predicted)")
     for k, row in enumerate(s["confusion"]):
         lines.append(f"    {k + 1}  " + "".join(f"{v:7d}" for v in row))
+    lines.append("  accuracy per view  " + ", ".join(f"{name} {acc:.3f}" for name, acc in s["view_accuracy"].items()))
     d = s["transition_delays"]
     lines.append(
         f"  transitions: {len(d)} detected, {s['missed_transitions']} missed, {s['extra_transitions']} extra; delay (dated onset - truth) "
         + (f"median {np.median(d):.0f}, from {min(d)} to {max(d)} frame sets" if d else "-")
     )
+    by = s["delays_by_transition"]
+    if by:
+        order = sorted(by, key=lambda key: [int(x) for x in key.split("->")])
+        cells = (f"{key}: " + " ".join("-" if x is None else f"{x:+d}" for x in by[key]) for key in order)
+        lines.append("  delay by transition (frame sets; '-' missed)  " + "; ".join(cells))
     lines.append(f"timeline accuracy: {s['timeline_accuracy']:.3f}")
     return lines

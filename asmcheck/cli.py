@@ -845,9 +845,15 @@ def eval_stages(
     from recorder.config import load_procedure
 
     proc = load_procedure(procedure, settings or ())
+    held_out = [*sessions, *(more or [])]
     for folder in models:
         sm = StageModels(folder)
-        results = [evaluate_session(sm, s, proc, proc.settings.stages) for s in [*sessions, *(more or [])]]
+        results = []
+        with _progress_bar(f"eval {folder.name}") as bar:
+            task = bar.add_task("eval", total=len(held_out))
+            for s in held_out:
+                results.append(evaluate_session(sm, s, proc, proc.settings.stages))
+                bar.advance(task)
         for line in eval_lines(f"{folder} ({sm.mode})", summarise(results, len(proc.stages))):
             typer.echo(line)
 

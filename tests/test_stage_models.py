@@ -214,3 +214,20 @@ def test_actions_from_transitions_and_the_hand() -> None:
     assert acts[2]["flags"] == ["repeated"]
     assert result["missing"] == [3, 4, 5]
     assert any("went back 3 -> 2" in f for f in result["flags"]) and any("action 5 never completed" in f for f in result["flags"])
+
+
+def test_summary_per_view_and_by_transition() -> None:
+    from analysis.stage_eval import SessionEval, eval_lines, summarise
+
+    truth = np.array([1] * 10 + [2] * 10 + [3] * 10)
+    per_view = np.stack([truth, np.where(np.arange(30) < 12, 1, truth), np.full(30, 2)])  # right, 2 frames late, stuck at 2
+    active = np.array([1] * 12 + [2] * 18)  # 1->2 dated 2 late, 2->3 never
+    transitions = [{"set_index": 12, "confirmed_index": 21, "from": 1, "to": 2, "kind": "forward"}]
+    ev = SessionEval(truth, per_view, active, transitions, [(10, 2), (20, 3)], ["kinect", "left", "right"])
+    s = summarise([ev, ev], 3)
+    assert s["view_accuracy"] == pytest.approx({"kinect": 1.0, "left": 28 / 30, "right": 10 / 30})
+    assert s["delays_by_transition"] == {"1->2": [2, 2], "2->3": [None, None]}
+    assert s["missed_transitions"] == 2 and s["extra_transitions"] == 0 and s["timeline_accuracy"] == pytest.approx(18 / 30)
+    lines = eval_lines("m", s)
+    assert "  accuracy per view  kinect 1.000, left 0.933, right 0.333" in lines
+    assert any(line.endswith("1->2: +2 +2; 2->3: - -") for line in lines)

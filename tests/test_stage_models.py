@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REPO
 
 from analysis.stage_models import LABELS_FILE, StageModels, cells, crop, fixture_roi, session_samples, train_stage_models
 from recorder.config import load_procedure
@@ -138,6 +141,11 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     np.testing.assert_array_equal(table["active"], ev.active)  # the step (lazy, active cell only) and the evaluation agree
     s = summarise([ev], 6)
     assert 0.0 <= s["timeline_accuracy"] <= 1.0 and np.array(s["confusion"]).sum() > 0
+    cmd = [sys.executable, "-m", "asmcheck", "eval", "stages", "--models", str(tmp_path / "single"), "--sessions", str(tiny_sessions[1])]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout.splitlines()
+    assert out[-1] == f"timeline accuracy: {s['timeline_accuracy']:.3f}" and any(line.startswith("  accuracy per view  kinect ") for line in out)
 
 
 def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path) -> None:

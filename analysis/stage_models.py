@@ -296,6 +296,7 @@ def train_stage_models(
     group_init: bool = False,
     cell_epochs: int = 3,
     base_model: Path | None = None,
+    seed: int = 0,
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
@@ -307,7 +308,8 @@ def train_stage_models(
     specialises features learnt from every stage's images, instead of learning from the third of
     them it covers, and (classify) its class layer starts from the single model's rows of its stages.
     ``base_model`` (a folder of a trained single classifier of the same task, size and crop box)
-    is such a start without training it again.
+    is such a start without training it again. ``seed`` is ultralytics' training seed (training is
+    deterministic for one seed; the spread between seeds is a measure of what a comparison can tell).
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -342,6 +344,7 @@ def train_stage_models(
         "augment": AUGMENT,
         "cells": {},
         "sessions": [str(s) for s in sessions],
+        "seed": seed,
     }
     with tempfile.TemporaryDirectory(prefix="asmcheck-stages-") as tmp:
         tmp = Path(tmp)
@@ -375,7 +378,7 @@ def train_stage_models(
             t0 = time.perf_counter()
             result = model.train(
                 data=target, epochs=n_epochs, imgsz=imgsz, batch=batch, device=device, amp=device != "cpu", workers=0, project=str(tmp / "runs"),
-                name=name, exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=0, deterministic=True, **AUGMENT,
+                name=name, exist_ok=True, plots=False, verbose=False, pretrained=weights is not None, seed=seed, deterministic=True, **AUGMENT,
             )  # fmt: skip
             seconds = time.perf_counter() - t0
             classes = [int(model.model.names[i].removeprefix("stage")) for i in range(len(model.model.names))]

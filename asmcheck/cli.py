@@ -792,6 +792,7 @@ def train_stages(
         Path | None,
         typer.Option(help="Group: start every cell from this trained single model (a folder from --mode single) instead of training one.", show_default=False),
     ] = None,
+    seed: Annotated[int, typer.Option(help="ultralytics' training seed (weight initialisation and batch order); training is deterministic for one seed.")] = 0,
     procedure: ProcedureOpt = None,
 ) -> None:
     """Train the stage models (offline, from ultralytics' packaged yaml); writes OUT/model_<id>.pt and OUT/manifest.json.
@@ -820,6 +821,7 @@ def train_stages(
             group_init=from_single,
             cell_epochs=cell_epochs,
             base_model=base_model,
+            seed=seed,
         )
     for cell, info in manifest["cells"].items():
         metric = f"val top-1 {info['val_top1']:.3f}" if "val_top1" in info else f"val mAP50 {info['val_map50']:.3f}"

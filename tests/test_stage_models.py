@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -126,6 +127,8 @@ def test_consensus_and_state_machine() -> None:
 
 
 def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
+    import torch
+
     from analysis.pipeline import STEPS, run_pipeline
     from analysis.stage_eval import evaluate_session, summarise
     from analysis.stages import read_stages
@@ -146,6 +149,10 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     out = r.stdout.splitlines()
     assert out[-1] == f"timeline accuracy: {s['timeline_accuracy']:.3f}" and any(line.startswith("  accuracy per view  kinect ") for line in out)
+    other = train_stage_models(tiny_sessions, tmp_path / "seed1", proc, mode="single", epochs=1, imgsz=64, stride=2, batch=16, seed=1)
+    assert other["seed"] == 1 and json.loads((tmp_path / "single" / "manifest.json").read_text())["seed"] == 0
+    a, b = (torch.load(tmp_path / d / "model_0.pt", weights_only=True) for d in ("single", "seed1"))
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # the seed reaches ultralytics (initialisation, batch order)
 
 
 def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path) -> None:

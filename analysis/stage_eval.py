@@ -94,11 +94,10 @@ def summarise(results: list[SessionEval], n_stages: int) -> dict:
     adjacent = sum(conf[i, j] for i in range(n_stages) for j in range(n_stages) if abs(i - j) == 1) / conf.sum()
     active_ok = np.concatenate([r.active == r.truth for r in results])
     right: dict[str, list[np.ndarray]] = {}
+    delays, by_transition, missed, false = [], {}, 0, 0
     for r in results:
         for v, name in enumerate(r.views):
             right.setdefault(name, []).append(r.per_view[v] == r.truth)
-    delays, by_transition, missed, false = [], {}, 0, 0
-    for r in results:
         used = set()
         for t, stage in r.true_changes:
             near = [(abs(tr["set_index"] - t), i) for i, tr in enumerate(r.transitions) if tr["to"] == stage and i not in used]

@@ -210,12 +210,38 @@ def write_images(
     return written
 
 
+CELL_IMAGES = ("neighbours", "all")
+FAR_SHARE = 0.5  # cell_images "all": the other stages' images on one side, at most this share of the near stage's count
+
+
+def cell_items(items: Sequence[tuple[Path, int, object]], stages: list[int], cell_images: str = "neighbours") -> list[tuple[Path, int, object]]:
+    """The ``(file, label stage, box)`` items one model learns from, out of every written image.
+
+    ``neighbours`` (the thesis): only the images of ``stages``. ``all`` also labels images of the
+    stages beyond a cell's ends with the end they lie beyond (a cell over 2, 3, 4 learns stage 1 as
+    "2: before 3" and 5, 6 as "4: after 3"), evenly subsampled to at most ``FAR_SHARE`` of that end's
+    own count: the question a cell answers at its edges (is part k placed yet?) is then also learnt
+    from the images of every other stage, not only from the third of the images it covers.
+    """
+    if cell_images not in CELL_IMAGES:
+        raise AsmcheckError(None, f"--cell-images {cell_images!r}: expected one of {', '.join(CELL_IMAGES)}")
+    out = [it for it in items if it[1] in stages]
+    if cell_images == "neighbours":
+        return out
+    lo, hi = min(stages), max(stages)
+    for end, far in ((lo, [it for it in items if it[1] < lo]), (hi, [it for it in items if it[1] > hi])):
+        n = int(FAR_SHARE * sum(1 for it in items if it[1] == end))
+        if far and n:
+            pick = np.unique(np.linspace(0, len(far) - 1, min(n, len(far))).round().astype(int))
+            out += [(far[i][0], end, far[i][2]) for i in pick]
+    return out
+
+
 def _detection_cell(data: Path, cell_stages: list[int], written: dict[str, list]) -> Path:
-    """An ultralytics detection dataset for one cell (hard links + YOLO labels, class = index in the cell)."""
+    """An ultralytics detection dataset for one cell (hard links + YOLO labels, class = index in the cell);
+    ``written`` holds each split's ``(file, label stage, box)`` items of the cell."""
     for split, items in written.items():
         for path, stage, box in items:
-            if stage not in cell_stages:
-                continue
             img = data / "images" / split / path.name
             img.parent.mkdir(parents=True, exist_ok=True)
             os.link(path, img)
@@ -297,6 +323,7 @@ def train_stage_models(
     cell_epochs: int = 3,
     base_model: Path | None = None,
     seed: int = 0,
+    cell_images: str = "neighbours",
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
@@ -310,6 +337,8 @@ def train_stage_models(
     ``base_model`` (a folder of a trained single classifier of the same task, size and crop box)
     is such a start without training it again. ``seed`` is ultralytics' training seed (training is
     deterministic for one seed; the spread between seeds is a measure of what a comparison can tell).
+    ``cell_images`` (group) chooses what a cell learns from (:func:`cell_items`): ``neighbours``, only
+    its stages' images (the thesis), or ``all``, also the other stages' as before or after it.
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -324,6 +353,10 @@ def train_stage_models(
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
     if base_model is not None and mode != "group":
         raise AsmcheckError(None, "--base-model starts the cells of a group: use it with --mode group")
+    if cell_images not in CELL_IMAGES:
+        raise AsmcheckError(None, f"--cell-images {cell_images!r}: expected one of {', '.join(CELL_IMAGES)}")
+    if cell_images != "neighbours" and mode != "group":
+        raise AsmcheckError(None, f"--cell-images {cell_images} chooses the images of a group's cells: use it with --mode group")
     if base_model is not None and group_init:
         raise AsmcheckError(None, "--from-single trains the model the cells start from, --base-model names one: use one of them")
     n_stages = len(procedure.stages)
@@ -345,6 +378,7 @@ def train_stage_models(
         "cells": {},
         "sessions": [str(s) for s in sessions],
         "seed": seed,
+        "cell_images": cell_images,
     }
     with tempfile.TemporaryDirectory(prefix="asmcheck-stages-") as tmp:
         tmp = Path(tmp)
@@ -355,23 +389,23 @@ def train_stage_models(
         import torch
         from ultralytics import YOLO
 
-        def fit(name: str, stages: list[int], n_epochs: int, init: dict | None):
+        def fit(name: str, stages: list[int], n_epochs: int, init: dict | None, images: str = "neighbours"):
             data = tmp / name
-            counts = {st: sum(1 for _, stage, _ in written["train"] if stage == st) for st in stages}
-            if min(counts.values()) == 0:
-                raise AsmcheckError(None, f"{name}: no training images of stage(s) {[s for s, n in counts.items() if n == 0]}; add sessions that show them")
+            mine = {split: cell_items(items, stages, images) for split, items in written.items()}
+            own = {st: sum(1 for _, stage, _ in written["train"] if stage == st) for st in stages}
+            if min(own.values()) == 0:
+                raise AsmcheckError(None, f"{name}: no training images of stage(s) {[s for s, n in own.items() if n == 0]}; add sessions that show them")
+            counts = {st: sum(1 for _, stage, _ in mine["train"] if stage == st) for st in stages}
             if task == "classify":
-                for split in ("train", "val"):
+                for split, items in mine.items():
                     for st in stages:
-                        dst = data / split / f"stage{st}"
-                        dst.mkdir(parents=True, exist_ok=True)
-                        for f, stage, _ in written[split]:
-                            if stage == st:
-                                os.link(f, dst / f.name)
+                        (data / split / f"stage{st}").mkdir(parents=True, exist_ok=True)
+                    for f, stage, _ in items:
+                        os.link(f, data / split / f"stage{stage}" / f.name)
                 _balance(data / "train", max(counts.values()))
                 target = str(data)
             else:
-                target = str(_detection_cell(data, stages, written))
+                target = str(_detection_cell(data, stages, mine))
             model = YOLO(str(weights) if weights is not None else TASKS[task])
             if init is not None:
                 model.add_callback("on_pretrain_routine_end", _start_from(*init))
@@ -387,6 +421,7 @@ def train_stage_models(
                 "stages": stages,
                 "classes": classes,
                 "train_images": counts,
+                "other_stage_images": sum(counts.values()) - sum(own.values()),
                 **metric,
                 "epochs": n_epochs,
                 "train_seconds": seconds,
@@ -402,7 +437,7 @@ def train_stage_models(
             base = (state, info["classes"])
             manifest["base_model"] = {**info, "note": "a single model over all stages; every cell starts from its weights"}
         for done, (cell, stages) in enumerate(plan.items()):
-            state, info = fit(f"cell{cell}", stages, cell_epochs if base is not None else epochs, base)
+            state, info = fit(f"cell{cell}", stages, cell_epochs if base is not None else epochs, base, cell_images)
             torch.save(state, out / f"model_{cell}.pt")
             manifest["cells"][str(cell)] = {**info, "file": f"model_{cell}.pt"}
             if progress is not None:

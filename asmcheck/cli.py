@@ -793,6 +793,13 @@ def train_stages(
         typer.Option(help="Group: start every cell from this trained single model (a folder from --mode single) instead of training one.", show_default=False),
     ] = None,
     seed: Annotated[int, typer.Option(help="ultralytics' training seed (weight initialisation and batch order); training is deterministic for one seed.")] = 0,
+    cell_images: Annotated[
+        str,
+        typer.Option(
+            help="Group: what each cell learns from. neighbours: only its stages' images (the thesis); all: also the other stages' images, "
+            "as 'before' or 'after' the cell (subsampled to half of its end stage's count)."
+        ),
+    ] = "neighbours",
     procedure: ProcedureOpt = None,
 ) -> None:
     """Train the stage models (offline, from ultralytics' packaged yaml); writes OUT/model_<id>.pt and OUT/manifest.json.
@@ -822,6 +829,7 @@ def train_stages(
             cell_epochs=cell_epochs,
             base_model=base_model,
             seed=seed,
+            cell_images=cell_images,
         )
     for cell, info in manifest["cells"].items():
         metric = f"val top-1 {info['val_top1']:.3f}" if "val_top1" in info else f"val mAP50 {info['val_map50']:.3f}"

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import REPO
 
-from analysis.stage_models import LABELS_FILE, StageModels, cells, crop, fixture_roi, session_samples, train_stage_models
+from analysis.stage_models import LABELS_FILE, StageModels, cell_items, cells, crop, fixture_roi, session_samples, train_stage_models
 from recorder.config import load_procedure
 from recorder.errors import AsmcheckError
 from recorder.rig import default_rig, project
@@ -22,6 +22,22 @@ def test_cells_cover_neighbouring_stages() -> None:
     assert cells(6, "single") == {0: [1, 2, 3, 4, 5, 6]}
     group = cells(6, "group")
     assert group[1] == [1, 2] and group[3] == [2, 3, 4] and group[6] == [5, 6]
+
+
+def test_cell_items_label_the_other_stages_as_before_or_after() -> None:
+    items = [(Path(f"s{st}_{i}.png"), st, None) for st in range(1, 7) for i in range(10 if st != 6 else 4)]
+    near = cell_items(items, [2, 3, 4])
+    assert [st for _, st, _ in near] == [2] * 10 + [3] * 10 + [4] * 10 and near == [it for it in items if it[1] in (2, 3, 4)]
+    wide = cell_items(items, [2, 3, 4], "all")
+    assert wide[:30] == near
+    far = wide[30:]
+    assert [st for _, st, _ in far] == [2] * 5 + [4] * 5  # half of the end stage's 10 images
+    assert {p.name[:2] for p, st, _ in far if st == 2} == {"s1"} and {p.name[:2] for p, st, _ in far if st == 4} == {"s5", "s6"}  # spread over 5 and 6
+    assert len({p for p, _, _ in wide}) == len(wide)
+    assert cell_items(items, [5, 6], "all")[-5:] == [(p, 5, None) for p, _, _ in cell_items(items, [5, 6], "all")[-5:]]
+    assert len(cell_items(items, [5, 6], "all")) == 14 + 5 and len(cell_items(items, [1, 2], "all")) == 20 + 5
+    with pytest.raises(AsmcheckError, match="--cell-images 'far'"):
+        cell_items(items, [2, 3, 4], "far")
 
 
 def test_fixture_roi_contains_the_fixture() -> None:
@@ -46,8 +62,11 @@ def tiny_sessions(tmp_path_factory) -> list[Path]:
 def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_path: Path) -> None:
     proc = load_procedure()
     assert {s.stage for s in session_samples(tiny_sessions[0], 1, 6)} == {1, 2, 3, 4, 5, 6}
-    manifest = train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64, stride=2, batch=16, group_init=True, cell_epochs=1)
+    manifest = train_stage_models(
+        tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64, stride=2, batch=16, group_init=True, cell_epochs=1, cell_images="all"
+    )
     assert set(manifest["cells"]) == {"1", "2", "3", "4", "5", "6"} and manifest["cells"]["3"]["classes"] == [2, 3, 4]
+    assert manifest["cell_images"] == "all" and manifest["cells"]["3"]["other_stage_images"] > 0 and manifest["cells"]["2"]["other_stage_images"] > 0
     assert manifest["base_model"]["classes"] == [1, 2, 3, 4, 5, 6]  # the single model every cell started from
     models = StageModels(tmp_path / "group")
     stage, conf = models.predict(3, np.zeros((4, 64, 64, 3), np.uint8))
@@ -73,6 +92,8 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="group", base_model=tmp_path / "group")  # a single model is the start
     with pytest.raises(AsmcheckError, match="use it with --mode group"):
         train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="single", base_model=tmp_path / "group")
+    with pytest.raises(AsmcheckError, match="use it with --mode group"):
+        train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="single", cell_images="all")
     with pytest.raises(AsmcheckError, match="use one of them"):
         train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="group", base_model=tmp_path / "group", group_init=True)
     broken = tmp_path / "broken"

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.stage_models import StageModels
-from analysis.stages import consensus, run_state_machine, sequence_lookup
+from analysis.stages import consensus, nearest_sample, run_state_machine, sequence_lookup
 from analysis.sync import match_frame_sets
 from recorder.config import Procedure, StageSettings
 from recorder.session import open_session
@@ -61,8 +61,9 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
                 crops[v, t] = models.prepare(frame, camera, procedure)
                 present[v, t] = True
     preds = {}
-    # settings.every: the models run on every n-th frame set and each frame set holds the last prediction (as the stages step does)
-    held = np.arange(T) // settings.every * settings.every
+    # settings.every: the models run on every n-th frame set and each frame set takes the nearest one's prediction (as the stages step does)
+    chosen = np.arange(0, T, settings.every)
+    held = chosen[nearest_sample(chosen, T)]
     for cell in models.models:
         p = np.zeros((len(views), T), np.int64)
         for v in range(len(views)):

@@ -4,8 +4,9 @@ Every view's fixture crop is classified; a *consensus* exists when all views agr
 by setting). In ``group`` mode the active cell k (the model over stages k-1, k, k+1) moves forward
 after ``n_stable`` consecutive frame sets of consensus k+1, backward after as many of k-1 (rework,
 flagged); the end cells cover two stages. ``single`` mode uses one model over all stages with the
-same stability filter. The models run on every ``every``-th frame set, batched; the state holds in
-between. Output ``analysis/stages.parquet`` (per-view class and confidence, consensus, active
+same stability filter. The models run on every ``every``-th frame set, batched; a frame set in
+between takes the prediction of the nearest one that ran (offline both neighbours are known, so a
+change is dated to within half the step, not a whole step late). Output ``analysis/stages.parquet`` (per-view class and confidence, consensus, active
 stage) and ``analysis/stages.json`` (transitions).
 """
 
@@ -126,6 +127,18 @@ def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_
     return StageTimeline(active, used, cons, transitions)
 
 
+def nearest_sample(chosen: np.ndarray, T: int) -> np.ndarray:
+    """``(T,)`` index into ``chosen`` (the sorted ``(J,)`` frame sets the models ran on, ``J >= 1``) of
+    the one nearest to each of ``T`` frame sets; a tie goes to the earlier one."""
+    chosen = np.asarray(chosen)
+    if chosen.ndim != 1 or not len(chosen):
+        raise ValueError(f"chosen: expected shape (J,) with J >= 1, got {chosen.shape}")
+    t = np.arange(T)
+    right = np.minimum(np.searchsorted(chosen, t), len(chosen) - 1)
+    left = np.maximum(right - 1, 0)
+    return np.where(np.abs(chosen[right] - t) < np.abs(t - chosen[left]), right, left)
+
+
 def prepare_views(ctx_session, procedure, models: StageModels, sets, every: int, progress: Callable[[int, int], None] | None = None):
     """Decode every view once: ``(V, J, S, S, 3)`` model inputs at the chosen frame sets ``(J,)``
     (every ``every``-th), ``(V, J)`` presence, and the view names."""
@@ -153,13 +166,13 @@ def prepare_views(ctx_session, procedure, models: StageModels, sets, every: int,
 class LazyCells:
     """Per-view predictions of each cell, computed in batched chunks only where that cell is asked.
 
-    Frame set ``t`` holds the prediction of the last chosen frame set at or before it (``every``).
+    Frame set ``t`` takes the prediction of the nearest chosen frame set (:func:`nearest_sample`).
     """
 
     def __init__(self, models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, rule: str, chunk: int = 64) -> None:
         self.models, self.inputs, self.have, self.rule, self.chunk = models, inputs, have, rule, chunk
         V, J = have.shape
-        self.col = np.searchsorted(chosen, np.arange(T), side="right") - 1  # (T,) chosen column holding at t
+        self.col = nearest_sample(chosen, T) if len(chosen) else np.full(T, -1)  # (T,) chosen column used at t
         self.stage = {k: np.zeros((V, J), np.int64) for k in models.models}
         self.conf = {k: np.full((V, J), np.nan) for k in models.models}
         self.done = {k: np.zeros(J, bool) for k in models.models}

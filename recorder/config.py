@@ -93,7 +93,7 @@ class StageSettings:
         "majority", "how many views must agree: a majority (default, by measurement: one occluded view no longer blocks a transition) or all (thesis)"
     )
     models: str = _setting("", "folder written by `asmcheck train stages` (relative paths: to the working directory); empty: no stage step")
-    every: int = _setting(3, "run the stage models on every n-th frame set (the state holds in between; 3 cost no timeline accuracy, README)", min=1)
+    every: int = _setting(3, "run the stage models on every n-th frame set (a frame set in between takes the nearest one's prediction; README)", min=1)
 
 
 @dataclass(frozen=True)

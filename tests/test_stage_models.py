@@ -147,6 +147,20 @@ def test_consensus_and_state_machine() -> None:
     assert [(t["from"], t["to"]) for t in single.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3), (3, 1)]
 
 
+def test_frame_sets_between_samples_take_the_nearest() -> None:
+    from analysis.stages import nearest_sample
+
+    chosen = np.arange(0, 11, 3)  # the models ran on 0, 3, 6, 9
+    assert chosen[nearest_sample(chosen, 11)].tolist() == [0, 0, 3, 3, 3, 6, 6, 6, 9, 9, 9]
+    assert nearest_sample(np.arange(0, 9, 2), 9).tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4]  # a tie goes to the earlier sample
+    frames = np.array([1] * 7 + [2] * 13)  # the stage changes at frame set 7, between the samples at 6 and 9
+    chosen = np.arange(0, 20, 3)
+    held = frames[chosen][nearest_sample(chosen, 20)]
+    assert np.flatnonzero(np.diff(held))[0] + 1 == 8  # dated one frame set late, not two (the last sample held on: 9)
+    with pytest.raises(ValueError, match=r"expected shape \(J,\) with J >= 1, got \(0,\)"):
+        nearest_sample(np.array([], int), 4)
+
+
 def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     import torch
 

@@ -6,8 +6,9 @@ after ``n_stable`` consecutive frame sets of consensus k+1, backward after as ma
 flagged); the end cells cover two stages. ``single`` mode uses one model over all stages with the
 same stability filter. The models run on every ``every``-th frame set, batched; a frame set in
 between takes the prediction of the nearest one that ran (offline both neighbours are known, so a
-change is dated to within half the step, not a whole step late). Output ``analysis/stages.parquet`` (per-view class and confidence, consensus, active
-stage) and ``analysis/stages.json`` (transitions).
+change is dated to within half the step, not a whole step late). Output
+``analysis/stages.parquet`` (per-view class and confidence, consensus, active stage) and
+``analysis/stages.json`` (transitions).
 """
 
 from __future__ import annotations

@@ -214,6 +214,11 @@ CELL_IMAGES = ("neighbours", "all")
 FAR_SHARE = 0.5  # cell_images "all": the other stages' images on one side, at most this share of the near stage's count
 
 
+def _check_cell_images(cell_images: str) -> None:
+    if cell_images not in CELL_IMAGES:
+        raise AsmcheckError(None, f"--cell-images {cell_images!r}: expected one of {', '.join(CELL_IMAGES)}")
+
+
 def cell_items(items: Sequence[tuple[Path, int, object]], stages: list[int], cell_images: str = "neighbours") -> list[tuple[Path, int, object]]:
     """The ``(file, label stage, box)`` items one model learns from, out of every written image.
 
@@ -223,8 +228,7 @@ def cell_items(items: Sequence[tuple[Path, int, object]], stages: list[int], cel
     own count: the question a cell answers at its edges (is part k placed yet?) is then also learnt
     from the images of every other stage, not only from the third of the images it covers.
     """
-    if cell_images not in CELL_IMAGES:
-        raise AsmcheckError(None, f"--cell-images {cell_images!r}: expected one of {', '.join(CELL_IMAGES)}")
+    _check_cell_images(cell_images)
     out = [it for it in items if it[1] in stages]
     if cell_images == "neighbours":
         return out
@@ -353,8 +357,7 @@ def train_stage_models(
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
     if base_model is not None and mode != "group":
         raise AsmcheckError(None, "--base-model starts the cells of a group: use it with --mode group")
-    if cell_images not in CELL_IMAGES:
-        raise AsmcheckError(None, f"--cell-images {cell_images!r}: expected one of {', '.join(CELL_IMAGES)}")
+    _check_cell_images(cell_images)
     if cell_images != "neighbours" and mode != "group":
         raise AsmcheckError(None, f"--cell-images {cell_images} chooses the images of a group's cells: use it with --mode group")
     if base_model is not None and group_init:

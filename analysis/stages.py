@@ -26,6 +26,7 @@ from analysis.context import StepContext
 from analysis.stage_models import StageModels
 from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
+from recorder.arrays import check_shape
 
 OUTPUT = "stages.parquet"
 TRANSITIONS = "stages.json"
@@ -131,8 +132,8 @@ def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_
 def nearest_sample(chosen: np.ndarray, T: int) -> np.ndarray:
     """``(T,)`` index into ``chosen`` (the sorted ``(J,)`` frame sets the models ran on, ``J >= 1``) of
     the one nearest to each of ``T`` frame sets; a tie goes to the earlier one."""
-    chosen = np.asarray(chosen)
-    if chosen.ndim != 1 or not len(chosen):
+    chosen = check_shape("chosen", np.asarray(chosen), ("J",))
+    if not len(chosen):
         raise ValueError(f"chosen: expected shape (J,) with J >= 1, got {chosen.shape}")
     t = np.arange(T)
     right = np.minimum(np.searchsorted(chosen, t), len(chosen) - 1)

@@ -256,7 +256,7 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
     import dataclasses
 
     from analysis.stage_models import StageModels
-    from analysis.stages import infer, prepare_views
+    from analysis.stages import FUSIONS, infer, prepare_views
     from analysis.sync import match_frame_sets
     from recorder.session import open_session
 
@@ -272,25 +272,28 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
         t0 = time.perf_counter()
         inputs, have, chosen, views = prepare_views(session, procedure, models, sets, every)
         t1 = time.perf_counter()
-        timeline, cells = infer(models, inputs, have, chosen, T, settings)
-        t2 = time.perf_counter()
         epochs = [c["seconds_per_epoch"] for c in models.manifest["cells"].values()]
         base = models.manifest.get("base_model")
-        rows.append(
-            {
-                "models": str(folder),
-                "mode": models.mode,
-                "task": models.task,
-                "prepare_s": t1 - t0,
-                "infer_s": t2 - t1,
-                "images": cells.evaluated,
-                "sets_per_s_infer": T / (t2 - t1),
-                "sets_per_s_total": T / (t2 - t0),
-                "train_s_per_epoch": (min(epochs), max(epochs)),
-                "base_s_per_epoch": None if base is None else base["seconds_per_epoch"],
-                "transitions": len(timeline.transitions),
-            }
-        )
+        for fusion in FUSIONS if models.mode == "group" else ("-",):  # a group both ways: the vote of the neighbours costs more models
+            t2 = time.perf_counter()
+            timeline, cells = infer(models, inputs, have, chosen, T, settings if fusion == "-" else dataclasses.replace(settings, fusion=fusion))
+            t3 = time.perf_counter()
+            rows.append(
+                {
+                    "models": str(folder),
+                    "mode": models.mode,
+                    "fusion": fusion,
+                    "task": models.task,
+                    "prepare_s": t1 - t0,
+                    "infer_s": t3 - t2,
+                    "images": cells.evaluated,
+                    "sets_per_s_infer": T / (t3 - t2),
+                    "sets_per_s_total": T / (t1 - t0 + t3 - t2),
+                    "train_s_per_epoch": (min(epochs), max(epochs)),
+                    "base_s_per_epoch": None if base is None else base["seconds_per_epoch"],
+                    "transitions": len(timeline.transitions),
+                }
+            )
     return {"session": str(session_path), "frame_sets": T, "views": len(views), "every": every, "rows": rows}
 
 
@@ -298,7 +301,7 @@ def stages_lines(r: dict) -> list[str]:
     """The stage benchmark as a table and a one-line summary."""
     lines = [
         f"session {r['session']}: {r['frame_sets']} frame sets x {r['views']} views, models on every {r['every']}. frame set",
-        f"  {'models':<28} {'mode':<7} {'task':<9} {'decode+crop s':>13} {'infer s':>8} {'images':>7} "
+        f"  {'models':<28} {'mode':<7} {'fusion':<10} {'task':<9} {'decode+crop s':>13} {'infer s':>8} {'images':>7} "
         f"{'sets/s (infer)':>14} {'sets/s (all)':>12} {'train s/epoch':>16}",
     ]
     for row in r["rows"]:
@@ -307,10 +310,12 @@ def stages_lines(r: dict) -> list[str]:
         if row["base_s_per_epoch"] is not None:
             ep = f"{row['base_s_per_epoch']:.1f} + cells {ep}"
         lines.append(
-            f"  {Path(row['models']).name:<28} {row['mode']:<7} {row['task']:<9} {row['prepare_s']:13.1f} {row['infer_s']:8.1f} {row['images']:7d} "
+            f"  {Path(row['models']).name:<28} {row['mode']:<7} {row['fusion']:<10} {row['task']:<9} "
+            f"{row['prepare_s']:13.1f} {row['infer_s']:8.1f} {row['images']:7d} "
             f"{row['sets_per_s_infer']:14.1f} {row['sets_per_s_total']:12.1f} {ep:>16}"
         )
-    lines.append("stages: " + ", ".join(f"{row['mode']} {row['sets_per_s_infer']:.0f} frame sets/s (inference)" for row in r["rows"]))
+    name = {"-": "", "active": " (active cell)", "neighbours": " (neighbours' vote)"}
+    lines.append("stages: " + ", ".join(f"{row['mode']}{name[row['fusion']]} {row['sets_per_s_infer']:.0f} frame sets/s (inference)" for row in r["rows"]))
     return lines
 
 

@@ -3,8 +3,8 @@
 The recorder hands this observer the newest frame of every camera a few times per second. It runs
 the same pieces as ``asmcheck analyze``: MediaPipe's hand landmarker per view (VIDEO mode), the
 batched fusion of the palm joints into 3D, the work-area test of the actions step, and, where
-stage models are given, the active cell's model on every view with the consensus rule and the
-stability filter of the stages step (``n_stable`` scaled to the decimated rate). Its triggers
+stage models are given, the stage of every view as the stages step reads it (the active cell, or the
+vote of the cells around it) with the consensus rule and the stability filter of the stages step (``n_stable`` scaled to the decimated rate). Its triggers
 ("the hand entered area a", "the stage became k") move the operator's prompts on.
 """
 
@@ -21,7 +21,7 @@ from analysis.actions import PALM, in_area
 from analysis.fusion import fuse_points
 from analysis.hand_model import resolve
 from analysis.keypoints2d import landmarker_options
-from analysis.stages import StageFilter, consensus
+from analysis.stages import StageFilter, consensus, read_stage, window_cells
 from recorder.config import Procedure
 from recorder.guidance import Trigger
 from recorder.rig import Rig
@@ -94,14 +94,15 @@ class LiveAnalysis:
         return out
 
     def stage_consensus(self, images: Mapping[str, np.ndarray]) -> int | None:
-        """The consensus of the active cell's model over the views present (``None``: none)."""
+        """The consensus over the views present (``None``: none) of what is read for the active stage
+        (``settings.stages.fusion``: the active cell, or the vote of the cells around it)."""
         assert self.models is not None and self.filter is not None
         cams = [cam for cam in self.rig if cam.name in images]
         if not cams:
             return None
         inputs = np.stack([self.models.prepare(images[cam.name], cam, self.procedure) for cam in cams])
-        cell = self.filter.state if self.models.mode == "group" else min(self.models.models)
-        pred, _ = self.models.predict(cell, inputs)
+        k, fusion = self.filter.state, self.procedure.settings.stages.fusion
+        pred, _ = read_stage(k, {c: self.models.scores(c, inputs) for c in window_cells(self.models, k, fusion)}, fusion)
         cons = consensus(np.ma.masked_array(pred[:, None]), self.procedure.settings.stages.consensus)
         return None if np.ma.getmaskarray(cons)[0] else int(cons[0])
 

@@ -2,7 +2,7 @@
 
 Per session: every view's fixture crop at every frame set; the truth is the simulator's stage of
 the reference stream's frame. Reported: per-stage precision and recall and the confusion matrix of
-per-view predictions (for a group, the cell centred on the true stage classifies), the accuracy of
+per-view predictions (for a group, read for the true stage: by ``settings.stages.fusion``), the accuracy of
 each view, the stage timeline accuracy after consensus and the stability filter, and the delay of
 each true transition (signed, frame sets from the true change to the transition's dated onset; a
 transition farther than ``DETECT_WINDOW`` is no detection, and every transition not matched to a
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.stage_models import StageModels
-from analysis.stages import consensus, nearest_sample, run_state_machine, sequence_lookup
+from analysis.stages import infer, prepare_views
 from analysis.sync import match_frame_sets
 from recorder.config import Procedure, StageSettings
 from recorder.session import open_session
@@ -31,7 +31,7 @@ class SessionEval:
     """One session's results."""
 
     truth: np.ndarray  # (T,)
-    per_view: np.ndarray  # (V, T) prediction of the cell centred on the true stage (single: the model)
+    per_view: np.ma.MaskedArray  # (V, T) prediction read for the true stage (group; single: the model); masked: no image
     active: np.ndarray  # (T,)
     transitions: list[dict]
     true_changes: list[tuple[int, int]]  # (set index, new stage)
@@ -39,45 +39,19 @@ class SessionEval:
 
 
 def evaluate_session(models: StageModels, session_path: Path, procedure: Procedure, settings: StageSettings) -> SessionEval:
+    """One held-out session through the stages step's own inference (:func:`analysis.stages.infer`)."""
     from recorder.sim.station import load_truth
 
     session = open_session(session_path)
     truth_all = load_truth(session_path)
-    rig = session.rig()
     views = [n for n, i in session.streams.items() if i.spec.kind == "colour"]
     sets = match_frame_sets({v: session.timestamps(v).host_time_ns for v in views}, {v: session.streams[v].spec.fps for v in views})
     ref = sets.reference
     T = len(sets)
     truth = truth_all["arrays"][ref]["stage"][sets.frame_index[ref].data].astype(np.int64)
-    crops = np.zeros((len(views), T, models.imgsz, models.imgsz, 3), np.uint8)
-    present = np.zeros((len(views), T), bool)
-    for v, name in enumerate(views):
-        camera = rig[session.streams[name].spec.camera]
-        idx = sets.frame_index[name]
-        want = {int(idx.data[t]): t for t in range(T) if not np.ma.getmaskarray(idx)[t]}
-        for i, frame in enumerate(session.frames(name, 0, max(want) + 1)):
-            t = want.get(i)
-            if t is not None:
-                crops[v, t] = models.prepare(frame, camera, procedure)
-                present[v, t] = True
-    preds = {}
-    # settings.every: the models run on every n-th frame set and each frame set takes the nearest one's prediction (as the stages step does)
-    chosen = np.arange(0, T, settings.every)
-    held = chosen[nearest_sample(chosen, T)]
-    for cell in models.models:
-        p = np.zeros((len(views), T), np.int64)
-        for v in range(len(views)):
-            p[v] = models.predict(cell, crops[v])[0]
-        preds[cell] = np.ma.array(p[:, held], mask=~present[:, held])
-    if models.mode == "single":
-        per_view = np.ma.getdata(preds[0])
-        timeline = run_state_machine(sequence_lookup(consensus(preds[0], settings.consensus)), T, settings.n_stable, "single")
-    else:
-        cells = sorted(preds)
-        stacked = np.stack([np.ma.getdata(preds[k]) for k in cells])  # (cells, V, T)
-        per_view = stacked[np.searchsorted(cells, truth), :, np.arange(T)].T  # the cell centred on the true stage
-        cons = {k: consensus(p, settings.consensus) for k, p in preds.items()}
-        timeline = run_state_machine(sequence_lookup(cons), T, settings.n_stable, "group")
+    inputs, have, chosen, views = prepare_views(session, procedure, models, sets, settings.every)
+    timeline, cells = infer(models, inputs, have, chosen, T, settings)
+    per_view = cells.views_over(truth)[0]  # group: read for the true stage
     changes = [(int(t), int(truth[t])) for t in np.flatnonzero(np.diff(truth)) + 1]
     return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes, views)
 
@@ -86,9 +60,10 @@ def summarise(results: list[SessionEval], n_stages: int) -> dict:
     """Precision, recall, confusion, accuracy per view, timeline accuracy, transition delays (all, and
     by transition ``"k->k+1"``) over sessions."""
     truth = np.concatenate([np.repeat(r.truth[None], r.per_view.shape[0], axis=0).ravel() for r in results])
-    pred = np.concatenate([r.per_view.ravel() for r in results])
+    pred = np.ma.concatenate([np.ma.asarray(r.per_view).ravel() for r in results])
+    seen = ~np.ma.getmaskarray(pred)
     conf = np.zeros((n_stages, n_stages), int)
-    np.add.at(conf, (truth - 1, np.clip(pred, 1, n_stages) - 1), 1)
+    np.add.at(conf, (truth[seen] - 1, np.ma.getdata(pred)[seen] - 1), 1)
     with np.errstate(invalid="ignore", divide="ignore"):
         recall = np.diag(conf) / conf.sum(axis=1)
         precision = np.diag(conf) / conf.sum(axis=0)
@@ -98,7 +73,8 @@ def summarise(results: list[SessionEval], n_stages: int) -> dict:
     delays, by_transition, missed, false = [], {}, 0, 0
     for r in results:
         for v, name in enumerate(r.views):
-            right.setdefault(name, []).append(r.per_view[v] == r.truth)
+            seen_v = ~np.ma.getmaskarray(np.ma.asarray(r.per_view)[v])
+            right.setdefault(name, []).append((np.ma.getdata(r.per_view[v]) == r.truth)[seen_v])
         used = set()
         for t, stage in r.true_changes:
             near = [(abs(tr["set_index"] - t), i) for i, tr in enumerate(r.transitions) if tr["to"] == stage and i not in used]

@@ -495,6 +495,7 @@ class StageModels:
         self.margin_m = float(self.manifest["roi"]["margin_m"])
         self.height_m = float(self.manifest["roi"]["height_m"])
         self.mode = self.manifest["mode"]
+        self.n_stages = int(self.manifest["stages"])
         self.task = self.manifest["task"]
         if self.task not in TASKS:
             raise AsmcheckError(path, f"task {self.task!r}: expected one of {', '.join(TASKS)}")
@@ -517,10 +518,12 @@ class StageModels:
             return crop(frame, self.roi(camera, procedure), self.imgsz)
         return letterbox(frame, self.imgsz)
 
-    def predict(self, cell: int, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Run one cell's model on ``(N, S, S, 3)`` BGR uint8 inputs: stage ``(N,)`` and confidence ``(N,)``.
+    def scores(self, cell: int, images: np.ndarray) -> np.ndarray:
+        """Run one cell's model on ``(N, S, S, 3)`` BGR uint8 inputs: ``(N, n_stages)`` per-stage
+        probabilities (column ``s - 1`` is stage ``s``; 0 for the stages the cell does not know).
 
-        Detection: the stage is the class of the most confident box (one workpiece per view).
+        Classification: the softmax. Detection: each class's most confident box (one workpiece per
+        view), normalised to sum 1 over the cell's classes.
         """
         import torch
 
@@ -528,10 +531,15 @@ class StageModels:
         x = torch.from_numpy(np.ascontiguousarray(images[..., ::-1].transpose(0, 3, 1, 2))).float() / 255.0
         with torch.no_grad():
             out = net(x)[0].numpy()
-        if self.task == "classify":
-            best = out.argmax(axis=1)
-            return np.array(classes)[best], out[np.arange(len(best)), best]
-        scores = out[:, 4:, :]  # (N, classes, anchors), sigmoid scores
-        flat = scores.reshape(len(scores), -1).argmax(axis=1)
-        cls, anchor = np.unravel_index(flat, scores.shape[1:])
-        return np.array(classes)[cls], scores[np.arange(len(scores)), cls, anchor]
+        if self.task == "detect":
+            best = out[:, 4:, :].max(axis=2)  # (N, classes): sigmoid score of each class's best box
+            out = best / np.maximum(best.sum(axis=1, keepdims=True), np.finfo(np.float32).tiny)
+        probs = np.zeros((len(images), self.n_stages))
+        probs[:, np.asarray(classes) - 1] = out
+        return probs
+
+    def predict(self, cell: int, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run one cell's model on ``(N, S, S, 3)`` BGR uint8 inputs: stage ``(N,)`` and its probability ``(N,)`` (:meth:`scores`)."""
+        probs = self.scores(cell, images)
+        best = probs.argmax(axis=1)
+        return best + 1, probs[np.arange(len(best)), best]

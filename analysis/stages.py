@@ -1,20 +1,23 @@
 """Stages step: the assembly stage at every frame set from all views (thesis 3.2.3-3.2.4).
 
 Every view's fixture crop is classified; a *consensus* exists when all views agree (or a majority,
-by setting). In ``group`` mode the active cell k (the model over stages k-1, k, k+1) moves forward
-after ``n_stable`` consecutive frame sets of consensus k+1, backward after as many of k-1 (rework,
-flagged); the end cells cover two stages. ``single`` mode uses one model over all stages with the
-same stability filter. The models run on every ``every``-th frame set, batched; a frame set in
-between takes the prediction of the nearest one that ran (offline both neighbours are known, so a
-change is dated to within half the step, not a whole step late). Output
-``analysis/stages.parquet`` (per-view class and confidence, consensus, active stage) and
-``analysis/stages.json`` (transitions).
+by setting). In ``group`` mode the active stage k moves forward after ``n_stable`` consecutive
+frame sets of consensus k+1, backward after as many of k-1 (rework, flagged); the end cells cover
+two stages. A view's stage at active stage k is read from the active cell k alone (``fusion =
+"active"``, the thesis) or from the vote of the cells that know both stages of each question
+(``"neighbours"``: cells k and k+1 on whether part k+1 is placed, cells k-1 and k on whether part k
+came out; :func:`neighbour_vote`). ``single`` mode uses one model over all stages with the same
+stability filter. The models run on every ``every``-th frame set, batched; a frame set in between
+takes the prediction of the nearest one that ran. Offline, each confirmed transition is dated at
+the change point of the views' votes (:func:`redate_onsets`) or at the first frame set of its
+stable run. Output ``analysis/stages.parquet`` (per-view class and probability, consensus, active
+stage) and ``analysis/stages.json`` (transitions).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +31,7 @@ from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
 from recorder.arrays import check_shape
 
+FUSIONS = ("active", "neighbours")
 OUTPUT = "stages.parquet"
 TRANSITIONS = "stages.json"
 
@@ -141,6 +145,78 @@ def nearest_sample(chosen: np.ndarray, T: int) -> np.ndarray:
     return np.where(np.abs(chosen[right] - t) < np.abs(t - chosen[left]), right, left)
 
 
+def neighbour_vote(k: int, probs: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A view's stage at active stage ``k`` from the group cells around it, and its probability.
+
+    ``probs[c]`` is cell ``c``'s ``(..., n_stages)`` per-stage probabilities (:meth:`StageModels.scores`)
+    for the cells present among ``k - 1, k, k + 1``; ``k`` must be present. Whether part ``k + 1`` is
+    placed is asked of the two cells that know both stage ``k`` and ``k + 1`` (cells ``k`` and
+    ``k + 1``): ``f``, the mean of their probabilities of a stage beyond ``k``; whether part ``k`` came
+    out again, of cells ``k - 1`` and ``k``: ``b``, the mean of their probabilities of a stage before
+    ``k``. The stage is ``k + 1`` where ``f > 1/2`` and ``f >= b``, else ``k - 1`` where ``b > 1/2``, else
+    ``k``; its probability is ``f``, ``b`` or ``1 - max(f, b)``. An end cell has no neighbour on one
+    side, and there its own probability (0) is used.
+    """
+    if k not in probs:
+        raise ValueError(f"probs: expected the active cell {k} among the cells, got {sorted(probs)}")
+    beyond = [probs[c][..., k:].sum(axis=-1) for c in (k, k + 1) if c in probs]  # column s - 1 is stage s: stages > k
+    before = [probs[c][..., : k - 1].sum(axis=-1) for c in (k - 1, k) if c in probs]
+    f, b = np.mean(beyond, axis=0), np.mean(before, axis=0)
+    forward = (f > 0.5) & (f >= b)
+    backward = ~forward & (b > 0.5)
+    stage = np.where(forward, k + 1, np.where(backward, k - 1, k))
+    return stage, np.where(forward, f, np.where(backward, b, 1.0 - np.maximum(f, b)))
+
+
+def window_cells(models: StageModels, k: int, fusion: str) -> list[int]:
+    """The cells whose predictions are read at active stage ``k`` (single: the one model)."""
+    if models.mode == "single":
+        return [min(models.models)]
+    return [k] if fusion == "active" else [c for c in (k - 1, k, k + 1) if c in models.models]
+
+
+def read_stage(k: int, probs: Mapping[int, np.ndarray], fusion: str) -> tuple[np.ndarray, np.ndarray]:
+    """Stage ``(...)`` and probability ``(...)`` at active stage ``k`` from the ``(..., n_stages)``
+    probabilities of :func:`window_cells` (``active`` or single: the one cell's most probable stage)."""
+    if fusion == "active" or len(probs) == 1:
+        (p,) = probs.values()
+        best = p.argmax(axis=-1)
+        return best + 1, np.take_along_axis(p, best[..., None], axis=-1)[..., 0]
+    return neighbour_vote(k, probs)
+
+
+def redate_onsets(timeline: StageTimeline, per_view: np.ma.MaskedArray) -> StageTimeline:
+    """Date each transition at the change point of the views' votes, offline.
+
+    ``per_view`` is the ``(V, T)`` stage each view gave at each frame set as read for the stage then
+    active (``timeline.used``; masked: no image). For the transition from ``a`` to ``b`` confirmed at
+    ``c``, over the frame sets since the previous confirmation (``w0 .. c``), the onset ``s`` maximises
+    the votes for ``a`` before ``s`` plus the votes for ``b`` from ``s`` on (a step fitted to the votes);
+    of a run of equally good onsets (frame sets with votes for neither) the middle one is taken. A
+    flicker just after the change (a view or a frame set that still shows the old stage) then no
+    longer dates the transition at the end of the flicker. ``run_index`` keeps the first frame set of
+    the stable run (the earlier dating); the fitted onset is never later, since in the run most
+    views vote ``b``. The confirmation (``confirmed_index``) and what was read are unchanged.
+    """
+    T = len(timeline.active)
+    per_view = check_shape("per_view", per_view, ("V", T))
+    data, have = np.ma.getdata(per_view), ~np.ma.getmaskarray(per_view)
+    active = np.full(T, timeline.active[0] if not timeline.transitions else timeline.transitions[0]["from"], np.int64)
+    transitions, w0 = [], 0
+    for tr in timeline.transitions:
+        c, a, b = tr["confirmed_index"], tr["from"], tr["to"]
+        old = np.sum(have[:, w0 : c + 1] & (data[:, w0 : c + 1] == a), axis=0)
+        new = np.sum(have[:, w0 : c + 1] & (data[:, w0 : c + 1] == b), axis=0)
+        score = np.concatenate([[0], np.cumsum(old)[:-1]]) + np.cumsum(new[::-1])[::-1]  # onset at w0 .. c: votes for a before it, for b from it on
+        best = np.flatnonzero(score == score.max())
+        block = np.split(best, np.flatnonzero(np.diff(best) > 1) + 1)[-1]  # the latest run of equal maxima
+        onset = w0 + int(block[(len(block) - 1) // 2])
+        transitions.append({**tr, "set_index": onset, "run_index": tr["set_index"]})
+        active[onset:] = b
+        w0 = c + 1
+    return StageTimeline(active, timeline.used, timeline.consensus, transitions)
+
+
 def prepare_views(ctx_session, procedure, models: StageModels, sets, every: int, progress: Callable[[int, int], None] | None = None):
     """Decode every view once: ``(V, J, S, S, 3)`` model inputs at the chosen frame sets ``(J,)``
     (every ``every``-th), ``(V, J)`` presence, and the view names."""
@@ -166,17 +242,23 @@ def prepare_views(ctx_session, procedure, models: StageModels, sets, every: int,
 
 
 class LazyCells:
-    """Per-view predictions of each cell, computed in batched chunks only where that cell is asked.
+    """Per-view predictions of each cell, computed in batched chunks only where a cell is asked.
 
     Frame set ``t`` takes the prediction of the nearest chosen frame set (:func:`nearest_sample`).
+    ``fusion`` (group only): ``active``, the active cell's own prediction (the thesis), or
+    ``neighbours``, the vote of the cells around it (:func:`neighbour_vote`).
     """
 
-    def __init__(self, models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, rule: str, chunk: int = 64) -> None:
+    def __init__(
+        self, models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, rule: str, fusion: str = "active", chunk: int = 64
+    ) -> None:
+        if fusion not in FUSIONS:
+            raise ValueError(f"fusion: expected one of {', '.join(FUSIONS)}, got {fusion!r}")
         self.models, self.inputs, self.have, self.rule, self.chunk = models, inputs, have, rule, chunk
+        self.fusion = fusion
         V, J = have.shape
         self.col = nearest_sample(chosen, T) if len(chosen) else np.full(T, -1)  # (T,) chosen column used at t
-        self.stage = {k: np.zeros((V, J), np.int64) for k in models.models}
-        self.conf = {k: np.full((V, J), np.nan) for k in models.models}
+        self.probs = {k: np.zeros((V, J, models.n_stages)) for k in models.models}
         self.done = {k: np.zeros(J, bool) for k in models.models}
         self.evaluated = 0  # view images run through a model
 
@@ -186,35 +268,53 @@ class LazyCells:
         for v in range(self.have.shape[0]):
             use = cols[self.have[v, cols]]
             if len(use):
-                self.stage[cell][v, use], self.conf[cell][v, use] = self.models.predict(cell, self.inputs[v, use])
+                self.probs[cell][v, use] = self.models.scores(cell, self.inputs[v, use])
                 self.evaluated += len(use)
         self.done[cell][cols] = True
 
-    def views_at(self, cell: int, t: int) -> np.ma.MaskedArray:
-        """``(V,)`` per-view stage of ``cell`` at frame set ``t`` (masked: no image)."""
-        j = self.col[t]
-        if j < 0:
-            return np.ma.masked_all(self.have.shape[0], np.int64)
-        if not self.done[cell][j]:
-            self._compute(cell, j)
-        return np.ma.array(self.stage[cell][:, j], mask=~self.have[:, j])
+    def read(self, k: int, cols: np.ndarray) -> tuple[np.ma.MaskedArray, np.ndarray]:
+        """``(V, n)`` per-view stage (masked: no image) and probability (NaN: no image) for active stage
+        ``k`` (single: any) at the chosen columns ``cols`` ``(n,)``."""
+        cells = window_cells(self.models, k, self.fusion)
+        for c in cells:
+            for j in np.unique(cols):
+                if not self.done[c][j]:
+                    self._compute(c, int(j))
+        stage, conf = read_stage(k, {c: self.probs[c][:, cols] for c in cells}, self.fusion)
+        have = self.have[:, cols]
+        return np.ma.array(stage, mask=~have), np.where(have, conf, np.nan)
+
+    def views_over(self, stage_at: np.ndarray) -> tuple[np.ma.MaskedArray, np.ndarray]:
+        """``(V, T)`` per-view stage and probability, each frame set ``t`` read for active stage
+        ``stage_at[t]`` (``(T,)``; single: ignored)."""
+        stage_at = check_shape("stage_at", np.asarray(stage_at), (len(self.col),))
+        V, T = self.have.shape[0], len(self.col)
+        stage, conf = np.ma.masked_all((V, T), np.int64), np.full((V, T), np.nan)
+        ok = self.col >= 0
+        keys = np.zeros(T, np.int64) if self.models.mode == "single" else stage_at
+        for k in np.unique(keys[ok]):
+            at = np.flatnonzero(ok & (keys == k))
+            stage[:, at], conf[:, at] = self.read(int(k), self.col[at])
+        return stage, conf
 
     def consensus_at(self, cell: int, t: int) -> int | None:
-        c = consensus(self.views_at(cell, t)[:, None], self.rule)
-        return None if np.ma.getmaskarray(c)[0] else int(np.ma.getdata(c)[0])
-
-    def conf_at(self, cell: int, t: int) -> np.ndarray:
         j = self.col[t]
-        return np.full(self.have.shape[0], np.nan) if j < 0 else np.where(self.have[:, j], self.conf[cell][:, j], np.nan)
+        if j < 0:
+            return None
+        c = consensus(self.read(cell, np.array([j]))[0], self.rule)
+        return None if np.ma.getmaskarray(c)[0] else int(np.ma.getdata(c)[0])
 
 
 def infer(models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, settings) -> tuple[StageTimeline, LazyCells]:
-    """The stage timeline: the active cell's model (group) or the single model, consensus, stability filter."""
-    cells = LazyCells(models, inputs, have, chosen, T, settings.consensus)
+    """The stage timeline: the active cell's model or its neighbours' vote (group) or the single
+    model, consensus, stability filter, and (``settings.onset == "fit"``) :func:`redate_onsets`."""
+    cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.fusion)
     if models.mode == "single":
         timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single")
     else:
         timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group")
+    if settings.onset == "fit":
+        timeline = redate_onsets(timeline, cells.views_over(timeline.used)[0])
     return timeline, cells
 
 
@@ -226,9 +326,7 @@ def run(ctx: StepContext) -> list[str]:
     T = len(sets)
     inputs, have, chosen, views = prepare_views(ctx.session, ctx.procedure, models, sets, s.every, ctx.progress)
     timeline, cells = infer(models, inputs, have, chosen, T, s)
-    cell_at = np.zeros(T, np.int64) if models.mode == "single" else timeline.used
-    per_view = np.ma.stack([cells.views_at(int(k), t) for t, k in enumerate(cell_at)], axis=1)  # (V, T): what the active cell saw
-    per_conf = np.stack([cells.conf_at(int(k), t) for t, k in enumerate(cell_at)], axis=1)
+    per_view, per_conf = cells.views_over(timeline.used)  # (V, T): what was read for the active stage
     cons = timeline.consensus
     for tr in timeline.transitions:
         tr["time_ns"] = int(sets.time_ns[tr["set_index"]])

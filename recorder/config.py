@@ -93,7 +93,19 @@ class StageSettings:
         "majority", "how many views must agree: a majority (default, by measurement: one occluded view no longer blocks a transition) or all (thesis)"
     )
     models: str = _setting("", "folder written by `asmcheck train stages` (relative paths: to the working directory); empty: no stage step")
-    every: int = _setting(3, "run the stage models on every n-th frame set (a frame set in between takes the nearest one's prediction; README)", min=1)
+    every: int = _setting(
+        1, "run the stage models on every n-th frame set (a frame set in between takes the nearest one's prediction; README); default: every one", min=1
+    )
+    fusion: Literal["neighbours", "active"] = _setting(
+        "neighbours",
+        "group: how a view's stage is read at active stage k: neighbours (default, by measurement) asks whether part k+1 is placed of the cells "
+        "k and k+1 together and whether part k came out of the cells k-1 and k; active: the active cell alone (thesis)",
+    )
+    onset: Literal["fit", "run"] = _setting(
+        "fit",
+        "offline dating of a confirmed transition: fit (default, by measurement) at the change point of the views' votes since the previous "
+        "transition; run: at the first frame set of the stable run",
+    )
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import subprocess
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import HAVE_HAND_MODEL, REPO
 
 from analysis.stage_models import LABELS_FILE, StageModels, cell_items, cells, crop, fixture_roi, session_samples, train_stage_models
 from recorder.config import load_procedure
@@ -71,19 +72,33 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     models = StageModels(tmp_path / "group")
     stage, conf = models.predict(3, np.zeros((4, 64, 64, 3), np.uint8))
     assert stage.shape == (4,) and set(stage) <= {2, 3, 4} and np.all((conf > 0) & (conf <= 1))
-    # the lazy inference (only the active cell runs) gives the timeline of the full evaluation
+    # the lazy inference (only the cells around the active stage run, in chunks) reads what the models give on every input
     from analysis.stage_eval import evaluate_session
-    from analysis.stages import infer, prepare_views
+    from analysis.stages import infer, prepare_views, read_stage, window_cells
     from analysis.sync import match_frame_sets
     from recorder.session import open_session
 
     session = open_session(tiny_sessions[1])
     names = [n for n, i in session.streams.items() if i.spec.kind == "colour"]
     sets = match_frame_sets({n: session.timestamps(n).host_time_ns for n in names}, {n: session.streams[n].spec.fps for n in names})
-    inputs, have, chosen, _ = prepare_views(session, proc, models, sets, 1)
-    timeline, cells = infer(models, inputs, have, chosen, len(sets), proc.settings.stages)
-    np.testing.assert_array_equal(timeline.active, evaluate_session(models, tiny_sessions[1], proc, proc.settings.stages).active)
-    assert cells.evaluated <= have.sum() * (1 + len(timeline.transitions))
+    inputs, have, chosen, _ = prepare_views(session, proc, models, sets, 2)
+    for fusion, cells_per_stage in (("active", 1), ("neighbours", 3)):
+        settings = dataclasses.replace(proc.settings.stages, every=2, fusion=fusion)
+        timeline, cells = infer(models, inputs, have, chosen, len(sets), settings)
+        direct = {c: np.stack([models.scores(c, x) for x in inputs]) for c in models.models}  # (V, J, n_stages) on every input
+        at = [(int(k), cells.col[t]) for t, k in enumerate(timeline.used)]
+        want = np.stack([read_stage(k, {c: direct[c][:, j] for c in window_cells(models, k, fusion)}, fusion)[0] for k, j in at], 1)
+        np.testing.assert_array_equal(np.ma.getdata(cells.views_over(timeline.used)[0]), want)
+        assert 0 < cells.evaluated <= have.sum() * cells_per_stage * (1 + len(timeline.transitions))
+        np.testing.assert_array_equal(timeline.active, evaluate_session(models, tiny_sessions[1], proc, settings).active)
+    if HAVE_HAND_MODEL:  # the live view reads the views as the stages step does (active stage 1 at the start)
+        from analysis.live import LiveAnalysis
+        from analysis.stages import consensus
+
+        live = LiveAnalysis(session.rig(), proc, stage_models=tmp_path / "group")
+        frames = {n: list(session.frames(n, 0, int(sets.frame_index[n].data[0]) + 1))[-1] for n in names}  # frame set 0
+        assert live.stage_consensus(frames) == consensus(cells.read(1, np.array([0]))[0], proc.settings.stages.consensus).tolist()[0]
+        live.close()
     with pytest.raises(AsmcheckError, match="already exists and is not empty"):
         train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64)
     with pytest.raises(AsmcheckError, match="need more than 1 session"):
@@ -145,6 +160,72 @@ def test_consensus_and_state_machine() -> None:
     assert tl.transitions[1]["kind"] == "backward (rework)"
     single = run_state_machine(sequence_lookup(seq), len(seq), 3, "single")
     assert [(t["from"], t["to"]) for t in single.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3), (3, 1)]
+
+
+def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
+    from analysis.stages import neighbour_vote
+
+    def probs(**by_stage: float) -> np.ndarray:
+        p = np.zeros(6)
+        for name, value in by_stage.items():
+            p[int(name[1:]) - 1] = value
+        return p
+
+    # active stage 3: cells 2 (stages 1-3), 3 (2-4), 4 (3-5)
+    cell2, cell4 = probs(s1=0.0, s2=0.1, s3=0.9), probs(s3=0.3, s4=0.6, s5=0.1)
+    stage, p = neighbour_vote(3, {2: cell2, 3: probs(s2=0.1, s3=0.3, s4=0.6), 4: cell4})
+    assert stage == 4 and p == pytest.approx(0.65)  # part 4 placed: (0.6 + 0.7) / 2
+    # cell 3 alone would say 4, but cell 4, which knows 3 and 4 as well, says 3: stays 3
+    stage, p = neighbour_vote(3, {2: cell2, 3: probs(s2=0.1, s3=0.35, s4=0.55), 4: probs(s3=0.9, s4=0.1)})
+    assert stage == 3 and p == pytest.approx(1 - 0.325)
+    # cell 2 cannot tell 3 from 4 (it knows no 4): it has no say on the way forward, only on the way back
+    stage, p = neighbour_vote(3, {2: probs(s2=0.9, s3=0.1), 3: probs(s2=0.05, s3=0.95), 4: cell4})
+    assert stage == 3 and p == pytest.approx(1 - 0.475)  # back (0.9 + 0.05) / 2, forward (0 + 0.7) / 2
+    stage, p = neighbour_vote(3, {2: probs(s2=0.9, s3=0.1), 3: probs(s2=0.3, s3=0.7), 4: cell4})
+    assert stage == 2 and p == pytest.approx(0.6)  # back (0.9 + 0.3) / 2
+    # the end cells have one neighbour; batches of views keep their shape
+    stage, _ = neighbour_vote(1, {1: np.stack([probs(s1=0.2, s2=0.8), probs(s1=0.9, s2=0.1)]), 2: np.stack([probs(s1=0.3, s2=0.6, s3=0.1)] * 2)})
+    assert stage.tolist() == [2, 1]  # forward (0.8 + 0.7) / 2 and (0.1 + 0.7) / 2
+    assert neighbour_vote(6, {5: probs(s5=0.3, s6=0.7), 6: probs(s5=0.2, s6=0.8)})[0] == 6
+    assert neighbour_vote(6, {5: probs(s4=0.5, s5=0.3, s6=0.2), 6: probs(s5=0.6, s6=0.4)})[0] == 5  # back (0.8 + 0.6) / 2
+    with pytest.raises(ValueError, match="the active cell 3"):
+        neighbour_vote(3, {2: cell2, 4: cell4})
+
+
+def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
+    from analysis.stages import consensus, redate_onsets, run_state_machine, sequence_lookup
+
+    # three views; stage 2 from frame set 20, but one view lags and at 23-24 two views flicker back to 1
+    votes = np.ones((3, 60), np.int64)
+    votes[:, 20:] = 2
+    votes[1, 20:26] = 1
+    votes[0, 23:25] = 1
+    per_view = np.ma.array(votes)
+    tl = run_state_machine(sequence_lookup(consensus(per_view, "majority")), 60, 10, "group")
+    assert [(t["set_index"], t["confirmed_index"]) for t in tl.transitions] == [(25, 34)]  # the stable run starts after the flicker
+    fit = redate_onsets(tl, per_view)
+    assert [(t["set_index"], t["run_index"], t["confirmed_index"]) for t in fit.transitions] == [(20, 25, 34)]
+    assert fit.active[:20].tolist() == [1] * 20 and fit.active[20:].tolist() == [2] * 40
+    # frame sets without any image between the stages: the middle of the gap
+    gap = np.ma.array(votes.copy(), mask=np.zeros_like(votes, bool))
+    gap[:, 20:26] = 2
+    gap[:, 14:20] = np.ma.masked
+    tl = run_state_machine(sequence_lookup(consensus(gap, "majority")), 60, 10, "group")
+    assert redate_onsets(tl, gap).transitions[0]["set_index"] == 17  # every onset from 14 to 20 fits the votes as well: the middle
+    # over random votes the fitted onset is never after the stable run's start, and rework is dated the same way
+    rng = np.random.default_rng(0)
+    truth = np.repeat([1, 2, 3, 2, 3, 4], 30)
+    noisy = np.where(rng.random((3, truth.size)) < 0.25, truth + rng.choice([-1, 1], (3, truth.size)), truth)
+    per_view = np.ma.array(noisy)
+    tl = run_state_machine(sequence_lookup(consensus(per_view, "majority")), truth.size, 5, "single")
+    fit = redate_onsets(tl, per_view)
+    assert [t["to"] for t in tl.transitions] == [2, 3, 2, 3, 4]
+    assert all(f["set_index"] <= t["set_index"] for f, t in zip(fit.transitions, tl.transitions, strict=True))
+    changes = np.array([30, 60, 90, 120, 150])
+    assert np.abs([t["set_index"] for t in fit.transitions] - changes).max() <= 2  # the stable runs start up to 10 late (160 for 150)
+    assert np.mean(fit.active == truth) >= np.mean(np.asarray(tl.active) == truth)
+    with pytest.raises(ValueError, match=r"per_view: expected shape \(V, 180\)"):
+        redate_onsets(tl, per_view[:, :10])
 
 
 def test_frame_sets_between_samples_take_the_nearest() -> None:

@@ -211,6 +211,7 @@ def write_images(
 
 
 CELL_IMAGES = ("neighbours", "all")
+DEFAULT_EPOCHS = {"single": 10, "group": 8}  # group: its cells see 1.4 times the images per epoch (cell_images "all"); README
 FAR_SHARE = 0.5  # cell_images "all": the other stages' images on one side, at most this share of the near stage's count
 
 
@@ -307,13 +308,24 @@ def _ultralytics_env(config_dir: Path) -> None:
 TASKS = {"classify": "yolov8n-cls.yaml", "detect": "yolov8s.yaml"}  # ultralytics' packaged model configurations
 
 
+def training_defaults(mode: str, epochs: int | None, cell_images: str | None, from_single: bool = False) -> tuple[int, str | None]:
+    """``epochs`` and ``cell_images`` as given, else the mode's defaults: a group's cells learn from
+    all images (``"all"``) for 8 epochs, a single model (or the single model cells start from) 10."""
+    if cell_images is not None and mode != "group":
+        raise AsmcheckError(None, f"--cell-images {cell_images} chooses the images of a group's cells: use it with --mode group")
+    if mode == "group":
+        cell_images = "all" if cell_images is None else cell_images
+        _check_cell_images(cell_images)
+    return (DEFAULT_EPOCHS["single" if from_single else mode] if epochs is None else epochs), cell_images
+
+
 def train_stage_models(
     sessions: Sequence[Path],
     out: Path,
     procedure: Procedure,
     mode: str = "group",
     val_sessions: int = 1,
-    epochs: int = 10,
+    epochs: int | None = None,
     imgsz: int = 128,
     stride: int = 3,
     batch: int = 32,
@@ -327,7 +339,7 @@ def train_stage_models(
     cell_epochs: int = 3,
     base_model: Path | None = None,
     seed: int = 0,
-    cell_images: str = "neighbours",
+    cell_images: str | None = None,
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
@@ -342,7 +354,10 @@ def train_stage_models(
     is such a start without training it again. ``seed`` is ultralytics' training seed (training is
     deterministic for one seed; the spread between seeds is a measure of what a comparison can tell).
     ``cell_images`` (group) chooses what a cell learns from (:func:`cell_items`): ``neighbours``, only
-    its stages' images (the thesis), or ``all``, also the other stages' as before or after it.
+    its stages' images (the thesis), or ``all`` (the default), also the other stages' as before or
+    after it. ``epochs`` defaults to :data:`DEFAULT_EPOCHS` of the mode: a group's cells with all
+    images see 1.4 times the images per epoch, and 8 epochs keep the group within the 20-minute
+    budget on a 2-core CPU (README, assembly stages).
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -357,9 +372,7 @@ def train_stage_models(
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
     if base_model is not None and mode != "group":
         raise AsmcheckError(None, "--base-model starts the cells of a group: use it with --mode group")
-    _check_cell_images(cell_images)
-    if cell_images != "neighbours" and mode != "group":
-        raise AsmcheckError(None, f"--cell-images {cell_images} chooses the images of a group's cells: use it with --mode group")
+    epochs, cell_images = training_defaults(mode, epochs, cell_images, from_single=group_init or base_model is not None)
     if base_model is not None and group_init:
         raise AsmcheckError(None, "--from-single trains the model the cells start from, --base-model names one: use one of them")
     n_stages = len(procedure.stages)
@@ -440,7 +453,8 @@ def train_stage_models(
             base = (state, info["classes"])
             manifest["base_model"] = {**info, "note": "a single model over all stages; every cell starts from its weights"}
         for done, (cell, stages) in enumerate(plan.items()):
-            state, info = fit(f"cell{cell}", stages, cell_epochs if base is not None else epochs, base, cell_images)
+            images = cell_images if mode == "group" else "neighbours"  # a single model's one cell covers every stage
+            state, info = fit(f"cell{cell}", stages, cell_epochs if base is not None else epochs, base, images)
             torch.save(state, out / f"model_{cell}.pt")
             manifest["cells"][str(cell)] = {**info, "file": f"model_{cell}.pt"}
             if progress is not None:

@@ -773,7 +773,14 @@ def train_stages(
     out: Annotated[Path, typer.Option(help="New folder for the models and manifest.json.")],
     more: Annotated[list[Path] | None, typer.Argument(help="More sessions (what follows --sessions S).", show_default=False)] = None,
     mode: Annotated[str, typer.Option(help="group (one model per stage over k-1, k, k+1: the thesis's YOLO group) or single.")] = "group",
-    epochs: Annotated[int, typer.Option(help="Training epochs per model (with --from-single: of the single model the cells start from).")] = 10,
+    epochs: Annotated[
+        int | None,
+        typer.Option(
+            help="Training epochs per model (with --from-single: of the single model the cells start from). Default: 10 for single, "
+            "8 for group (its cells see 1.4 times the images; 8 keep it within 20 minutes on 2 cores).",
+            show_default=False,
+        ),
+    ] = None,
     imgsz: Annotated[int, typer.Option(help="Square input size of the fixture crops, px.")] = 128,
     stride: Annotated[int, typer.Option(help="Use every n-th frame of each view.")] = 3,
     val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
@@ -794,12 +801,13 @@ def train_stages(
     ] = None,
     seed: Annotated[int, typer.Option(help="ultralytics' training seed (weight initialisation and batch order); training is deterministic for one seed.")] = 0,
     cell_images: Annotated[
-        str,
+        str | None,
         typer.Option(
-            help="Group: what each cell learns from. neighbours: only its stages' images (the thesis); all: also the other stages' images, "
-            "as 'before' or 'after' the cell (subsampled to half of its end stage's count)."
+            help="Group: what each cell learns from. all (default): also the other stages' images, as 'before' or 'after' the cell "
+            "(subsampled to half of its end stage's count); neighbours: only its stages' images (the thesis).",
+            show_default=False,
         ),
-    ] = "neighbours",
+    ] = None,
     procedure: ProcedureOpt = None,
 ) -> None:
     """Train the stage models (offline, from ultralytics' packaged yaml); writes OUT/model_<id>.pt and OUT/manifest.json.

@@ -165,6 +165,19 @@ def test_consensus_and_state_machine() -> None:
     assert [stable_frame_sets(settings, fps) for fps in (30, 60, 10, 5, 1)] == [10, 20, 3, 2, 1]
 
 
+def test_training_defaults_depend_on_the_mode() -> None:
+    from analysis.stage_models import training_defaults
+
+    assert training_defaults("group", None, None) == (8, "all")
+    assert training_defaults("group", None, None, from_single=True) == (10, "all")  # the single model the cells start from
+    assert training_defaults("group", 12, "neighbours") == (12, "neighbours")
+    assert training_defaults("single", None, None) == (10, None)
+    with pytest.raises(AsmcheckError, match="use it with --mode group"):
+        training_defaults("single", None, "neighbours")
+    with pytest.raises(AsmcheckError, match="--cell-images 'some'"):
+        training_defaults("group", None, "some")
+
+
 def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
     from analysis.stages import neighbour_vote
 

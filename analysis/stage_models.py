@@ -293,6 +293,13 @@ def _start_from(state: dict, classes: list[int]) -> Callable:
     return callback
 
 
+def ultralytics_config_dir() -> Path:
+    """``$XDG_CACHE_HOME/asmcheck/ultralytics`` (``~/.cache`` by default): ultralytics' settings and
+    font. Not a temporary folder: ultralytics writes its settings again after training, and would
+    recreate a removed one."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "asmcheck" / "ultralytics"
+
+
 def _ultralytics_env(config_dir: Path) -> None:
     """Offline settings: no network probes, and a font where ultralytics looks for Arial.ttf."""
     os.environ["YOLO_OFFLINE"] = "1"
@@ -398,7 +405,7 @@ def train_stage_models(
     }
     with tempfile.TemporaryDirectory(prefix="asmcheck-stages-") as tmp:
         tmp = Path(tmp)
-        _ultralytics_env(tmp / "config")
+        _ultralytics_env(ultralytics_config_dir())
         written = {
             split: write_images(items, tmp / "all" / split, imgsz, procedure, margin_m, height_m, task) for split, items in (("train", train_s), ("val", val_s))
         }

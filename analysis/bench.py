@@ -276,8 +276,7 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
         base = models.manifest.get("base_model")
         for fusion in FUSIONS if models.mode == "group" else ("-",):  # a group both ways: the vote of the neighbours costs more models
             t2 = time.perf_counter()
-            chosen_settings = settings if fusion == "-" else dataclasses.replace(settings, fusion=fusion)
-            timeline, cells = infer(models, inputs, have, chosen, T, chosen_settings, session.streams[sets.reference].spec.fps)
+            timeline, cells = infer(models, inputs, have, chosen, T, settings if fusion == "-" else dataclasses.replace(settings, fusion=fusion))
             t3 = time.perf_counter()
             rows.append(
                 {

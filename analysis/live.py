@@ -2,11 +2,10 @@
 
 The recorder hands this observer the newest frame of every camera a few times per second. It runs
 the same pieces as ``asmcheck analyze``: MediaPipe's hand landmarker per view (VIDEO mode), the
-batched fusion of the palm joints into 3D, the work-area test of the actions step, and, where stage
-models are given, the stage of every view as the stages step reads it (the active cell, or the vote
-of the cells around it) with the consensus rule and the stability filter of the stages step (the
-same duration at the decimated rate). Its triggers ("the hand entered area a", "the stage became k")
-move the operator's prompts on.
+batched fusion of the palm joints into 3D, the work-area test of the actions step, and, where
+stage models are given, the stage of every view as the stages step reads it (the active cell, or the
+vote of the cells around it) with the consensus rule and the stability filter of the stages step (``n_stable`` scaled to the decimated rate). Its triggers
+("the hand entered area a", "the stage became k") move the operator's prompts on.
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ from analysis.actions import PALM, in_area
 from analysis.fusion import fuse_points
 from analysis.hand_model import resolve
 from analysis.keypoints2d import landmarker_options
-from analysis.stages import StageFilter, consensus, read_stage, stable_frame_sets, window_cells
+from analysis.stages import StageFilter, consensus, read_stage, window_cells
 from recorder.config import Procedure
 from recorder.guidance import Trigger
 from recorder.rig import Rig
@@ -49,13 +48,15 @@ class LiveAnalysis:
         Cameras (the world camera first) and the areas, stages and settings.
     stage_models
         Folder written by ``asmcheck train stages``; ``None``: no live stage.
-    tap_fps
-        The decimated rate the recorder calls at (the stability filter waits as long as offline).
+    tap_fps, fps
+        The decimated rate the recorder calls at, and the cameras' rate (scales ``n_stable``).
     hand_model
         MediaPipe bundle (default: resolved as ``asmcheck analyze`` does).
     """
 
-    def __init__(self, rig: Rig, procedure: Procedure, stage_models: Path | None = None, tap_fps: float = 5.0, hand_model: Path | None = None) -> None:
+    def __init__(
+        self, rig: Rig, procedure: Procedure, stage_models: Path | None = None, tap_fps: float = 5.0, fps: float = 30.0, hand_model: Path | None = None
+    ) -> None:
         from mediapipe.tasks.python.vision import HandLandmarker
 
         self.rig = rig
@@ -71,7 +72,8 @@ class LiveAnalysis:
             from analysis.stage_models import StageModels
 
             self.models = StageModels(stage_models)
-            self.filter = StageFilter(stable_frame_sets(settings.stages, tap_fps), self.models.mode)
+            n_stable = max(2, round(settings.stages.n_stable * tap_fps / fps))
+            self.filter = StageFilter(n_stable, self.models.mode)
         self.area: int | None = None
         self._t0: int | None = None
         self._last_ms = -1

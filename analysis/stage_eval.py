@@ -50,7 +50,7 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
     T = len(sets)
     truth = truth_all["arrays"][ref]["stage"][sets.frame_index[ref].data].astype(np.int64)
     inputs, have, chosen, views = prepare_views(session, procedure, models, sets, settings.every)
-    timeline, cells = infer(models, inputs, have, chosen, T, settings, session.streams[ref].spec.fps)
+    timeline, cells = infer(models, inputs, have, chosen, T, settings)
     per_view = cells.views_over(truth)[0]  # group: read for the true stage
     changes = [(int(t), int(truth[t])) for t in np.flatnonzero(np.diff(truth)) + 1]
     return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes, views)

@@ -1,18 +1,17 @@
 """Stages step: the assembly stage at every frame set from all views (thesis 3.2.3-3.2.4).
 
 Every view's fixture crop is classified; a *consensus* exists when all views agree (or a majority,
-by setting). In ``group`` mode the active stage k moves forward after ``n_stable`` consecutive frame
-sets (counted at ``n_stable_fps``; the same duration at another rate) of consensus k+1, backward
-after as many of k-1 (rework, flagged); the end cells cover two stages. A view's stage at active
-stage k is read from the active cell k alone (``fusion = "active"``, the thesis) or from the vote of
-the cells that know both stages of each question (``"neighbours"``: cells k and k+1 on whether part
-k+1 is placed, cells k-1 and k on whether part k came out; :func:`neighbour_vote`). ``single`` mode
-uses one model over all stages with the same stability filter. The models run on every ``every``-th
-frame set, batched; a frame set in between takes the prediction of the nearest one that ran.
-Offline, each confirmed transition is dated at the change point of the views' votes
-(:func:`redate_onsets`) or at the first frame set of its stable run. Output
-``analysis/stages.parquet`` (per-view class and probability, consensus, active stage) and
-``analysis/stages.json`` (transitions).
+by setting). In ``group`` mode the active stage k moves forward after ``n_stable`` consecutive
+frame sets of consensus k+1, backward after as many of k-1 (rework, flagged); the end cells cover
+two stages. A view's stage at active stage k is read from the active cell k alone (``fusion =
+"active"``, the thesis) or from the vote of the cells that know both stages of each question
+(``"neighbours"``: cells k and k+1 on whether part k+1 is placed, cells k-1 and k on whether part k
+came out; :func:`neighbour_vote`). ``single`` mode uses one model over all stages with the same
+stability filter. The models run on every ``every``-th frame set, batched; a frame set in between
+takes the prediction of the nearest one that ran. Offline, each confirmed transition is dated at
+the change point of the views' votes (:func:`redate_onsets`) or at the first frame set of its
+stable run. Output ``analysis/stages.parquet`` (per-view class and probability, consensus, active
+stage) and ``analysis/stages.json`` (transitions).
 """
 
 from __future__ import annotations
@@ -169,12 +168,6 @@ def neighbour_vote(k: int, probs: Mapping[int, np.ndarray]) -> tuple[np.ndarray,
     return stage, np.where(forward, f, np.where(backward, b, 1.0 - np.maximum(f, b)))
 
 
-def stable_frame_sets(settings, fps: float) -> int:
-    """``n_stable`` at a stream rate of ``fps`` frame sets per second: the same duration as
-    ``settings.n_stable`` frame sets at ``settings.n_stable_fps`` (rounded, at least 1)."""
-    return max(1, round(settings.n_stable * fps / settings.n_stable_fps))
-
-
 def window_cells(models: StageModels, k: int, fusion: str) -> list[int]:
     """The cells whose predictions are read at active stage ``k`` (single: the one model)."""
     if models.mode == "single":
@@ -312,16 +305,14 @@ class LazyCells:
         return None if np.ma.getmaskarray(c)[0] else int(np.ma.getdata(c)[0])
 
 
-def infer(models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, settings, fps: float) -> tuple[StageTimeline, LazyCells]:
-    """The stage timeline of ``T`` frame sets at ``fps``: the active cell's model or its neighbours'
-    vote (group) or the single model, consensus, stability filter (:func:`stable_frame_sets`), and
-    (``settings.onset == "fit"``) :func:`redate_onsets`."""
+def infer(models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, settings) -> tuple[StageTimeline, LazyCells]:
+    """The stage timeline: the active cell's model or its neighbours' vote (group) or the single
+    model, consensus, stability filter, and (``settings.onset == "fit"``) :func:`redate_onsets`."""
     cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.fusion)
-    n_stable = stable_frame_sets(settings, fps)
     if models.mode == "single":
-        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, n_stable, "single")
+        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single")
     else:
-        timeline = run_state_machine(cells.consensus_at, T, n_stable, "group")
+        timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group")
     if settings.onset == "fit":
         timeline = redate_onsets(timeline, cells.views_over(timeline.used)[0])
     return timeline, cells
@@ -334,8 +325,7 @@ def run(ctx: StepContext) -> list[str]:
     sets = read_frame_sets(ctx.analysis_dir / SYNC_OUTPUT)
     T = len(sets)
     inputs, have, chosen, views = prepare_views(ctx.session, ctx.procedure, models, sets, s.every, ctx.progress)
-    fps = ctx.session.streams[sets.reference].spec.fps
-    timeline, cells = infer(models, inputs, have, chosen, T, s, fps)
+    timeline, cells = infer(models, inputs, have, chosen, T, s)
     per_view, per_conf = cells.views_over(timeline.used)  # (V, T): what was read for the active stage
     cons = timeline.consensus
     for tr in timeline.transitions:
@@ -350,10 +340,7 @@ def run(ctx: StepContext) -> list[str]:
     pq.write_table(pa.table(cols), ctx.output(OUTPUT))
     ctx.output(TRANSITIONS).write_text(json.dumps({"mode": models.mode, "transitions": timeline.transitions}, indent=2) + "\n", encoding="utf-8")
     ctx.progress(1, 1)
-    lines = [
-        f"{models.mode} models from {s.models}: consensus ({s.consensus}) at {100 * (~np.ma.getmaskarray(cons)).mean():.1f}% of frame sets; "
-        f"stable after {stable_frame_sets(s, fps)} frame sets at {fps:g} fps"
-    ]
+    lines = [f"{models.mode} models from {s.models}: consensus ({s.consensus}) at {100 * (~np.ma.getmaskarray(cons)).mean():.1f}% of frame sets"]
     lines.append("  transitions: " + (", ".join(f"{t['from']}->{t['to']} at set {t['set_index']}" for t in timeline.transitions) or "none"))
     return lines
 

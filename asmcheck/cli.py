@@ -298,7 +298,7 @@ def record(
     if live:
         from analysis.live import LiveAnalysis
 
-        observers.append(LiveAnalysis(rec_rig, proc, stage_models=stage_models, tap_fps=options.tap_fps))
+        observers.append(LiveAnalysis(rec_rig, proc, stage_models=stage_models, tap_fps=options.tap_fps, fps=fps))
     if rerun:
         from review.live import LiveView, start_viewer
 

@@ -88,14 +88,7 @@ class SmoothingSettings:
 class StageSettings:
     """Multi-view sliding YOLO group state logic (thesis 3.2.4)."""
 
-    n_stable: int = _setting(10, "consecutive frame sets of a non-central consensus before a transition, counted at n_stable_fps (thesis: 10)", min=1)
-    n_stable_fps: float = _setting(
-        30.0,
-        "frame rate n_stable is counted at (the thesis's 30 fps): at another rate the filter waits as long, round(n_stable x rate / n_stable_fps) "
-        "frame sets, at least 1",
-        min=0.0,
-        min_exclusive=True,
-    )
+    n_stable: int = _setting(10, "consecutive frame sets of a non-central consensus before a transition (thesis: 10)", min=1)
     consensus: Literal["all", "majority"] = _setting(
         "majority", "how many views must agree: a majority (default, by measurement: one occluded view no longer blocks a transition) or all (thesis)"
     )

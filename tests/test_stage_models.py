@@ -88,7 +88,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     inputs, have, chosen, _ = prepare_views(session, proc, models, sets, 2)
     for fusion, cells_per_stage in (("active", 1), ("neighbours", 3)):
         settings = dataclasses.replace(proc.settings.stages, every=2, fusion=fusion)
-        timeline, cells = infer(models, inputs, have, chosen, len(sets), settings, session.streams[sets.reference].spec.fps)
+        timeline, cells = infer(models, inputs, have, chosen, len(sets), settings)
         direct = {c: np.stack([models.scores(c, x) for x in inputs]) for c in models.models}  # (V, J, n_stages) on every input
         at = [(int(k), cells.col[t]) for t, k in enumerate(timeline.used)]
         want = np.stack([read_stage(k, {c: direct[c][:, j] for c in window_cells(models, k, fusion)}, fusion)[0] for k, j in at], 1)
@@ -149,7 +149,7 @@ def test_cells_start_from_the_base_models_weights() -> None:
 
 
 def test_consensus_and_state_machine() -> None:
-    from analysis.stages import consensus, run_state_machine, sequence_lookup, stable_frame_sets
+    from analysis.stages import consensus, run_state_machine, sequence_lookup
 
     pred = np.ma.array([[1, 2, 2, 2], [1, 2, 3, 2], [1, 2, 2, 2]], mask=[[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]])
     assert consensus(pred, "all").tolist() == [1, 2, None, None]
@@ -164,9 +164,6 @@ def test_consensus_and_state_machine() -> None:
     assert tl.transitions[1]["kind"] == "backward (rework)"
     single = run_state_machine(sequence_lookup(seq), len(seq), 3, "single")
     assert [(t["from"], t["to"]) for t in single.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3), (3, 1)]
-    # n_stable is a duration: 10 frame sets at the thesis's 30 fps are 3 at 10 fps and 2 at a live view's 5 fps
-    settings = load_procedure().settings.stages
-    assert [stable_frame_sets(settings, fps) for fps in (30, 60, 10, 5, 1)] == [10, 20, 3, 2, 1]
 
 
 def test_training_defaults_depend_on_the_mode() -> None:

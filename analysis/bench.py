@@ -315,7 +315,11 @@ def stages_lines(r: dict) -> list[str]:
             f"{row['sets_per_s_infer']:14.1f} {row['sets_per_s_total']:12.1f} {ep:>16}"
         )
     name = {"-": "", "active": " (active cell)", "neighbours": " (neighbours' vote)"}
-    lines.append("stages: " + ", ".join(f"{row['mode']}{name[row['fusion']]} {row['sets_per_s_infer']:.0f} frame sets/s (inference)" for row in r["rows"]))
+    lines.append(
+        "stages: "
+        + ", ".join(f"{Path(row['models']).name} ({row['mode']}{name[row['fusion']]}) {row['sets_per_s_infer']:.0f} frame sets/s" for row in r["rows"])
+        + " (inference)"
+    )
     return lines
 
 

@@ -277,7 +277,7 @@ class LazyCells:
         ``k`` (single: any) at the chosen columns ``cols`` ``(n,)``."""
         cells = window_cells(self.models, k, self.fusion)
         for c in cells:
-            for j in np.unique(cols):
+            for j in np.unique(cols[~self.done[c][cols]]):  # a chunk from the first missing column on, then the next still missing
                 if not self.done[c][j]:
                     self._compute(c, int(j))
         stage, conf = read_stage(k, {c: self.probs[c][:, cols] for c in cells}, self.fusion)

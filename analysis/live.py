@@ -2,10 +2,11 @@
 
 The recorder hands this observer the newest frame of every camera a few times per second. It runs
 the same pieces as ``asmcheck analyze``: MediaPipe's hand landmarker per view (VIDEO mode), the
-batched fusion of the palm joints into 3D, the work-area test of the actions step, and, where
-stage models are given, the stage of every view as the stages step reads it (the active cell, or the
-vote of the cells around it) with the consensus rule and the stability filter of the stages step (``n_stable`` scaled to the decimated rate). Its triggers
-("the hand entered area a", "the stage became k") move the operator's prompts on.
+batched fusion of the palm joints into 3D, the work-area test of the actions step, and, where stage
+models are given, the stage of every view as the stages step reads it (the active cell, or the vote
+of the cells around it) with the consensus rule and the stability filter of the stages step
+(``n_stable`` scaled to the decimated rate). Its triggers ("the hand entered area a", "the stage
+became k") move the operator's prompts on.
 """
 
 from __future__ import annotations

@@ -63,16 +63,6 @@ class StageTimeline:
     transitions: list[dict] = field(default_factory=list)
 
 
-def sequence_lookup(cons_by_cell: dict[int, np.ma.MaskedArray] | np.ma.MaskedArray) -> Callable[[int, int], int | None]:
-    """``consensus_at(k, t)`` over precomputed ``(T,)`` consensus sequences (one per cell, or one for all)."""
-
-    def at(k: int, t: int) -> int | None:
-        seq = cons_by_cell if isinstance(cons_by_cell, np.ndarray) else cons_by_cell[k]
-        return None if np.ma.getmaskarray(seq)[t] else int(np.ma.getdata(seq)[t])
-
-    return at
-
-
 @dataclass
 class StageFilter:
     """The stability filter and sliding rule, one consensus at a time (offline and live share it).

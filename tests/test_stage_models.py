@@ -20,6 +20,11 @@ from recorder.errors import AsmcheckError
 from recorder.rig import default_rig, project
 
 
+def sequence_lookup(seq: np.ma.MaskedArray):
+    """``consensus_at(k, t)`` for :func:`analysis.stages.run_state_machine` over one precomputed ``(T,)`` consensus."""
+    return lambda k, t: None if np.ma.getmaskarray(seq)[t] else int(np.ma.getdata(seq)[t])
+
+
 def test_cells_cover_neighbouring_stages() -> None:
     assert cells(6, "single") == {0: [1, 2, 3, 4, 5, 6]}
     group = cells(6, "group")
@@ -149,7 +154,7 @@ def test_cells_start_from_the_base_models_weights() -> None:
 
 
 def test_consensus_and_state_machine() -> None:
-    from analysis.stages import consensus, run_state_machine, sequence_lookup
+    from analysis.stages import consensus, run_state_machine
 
     pred = np.ma.array([[1, 2, 2, 2], [1, 2, 3, 2], [1, 2, 2, 2]], mask=[[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]])
     assert consensus(pred, "all").tolist() == [1, 2, None, None]
@@ -210,7 +215,7 @@ def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
 
 
 def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
-    from analysis.stages import consensus, redate_onsets, run_state_machine, sequence_lookup
+    from analysis.stages import consensus, redate_onsets, run_state_machine
 
     # three views; stage 2 from frame set 20, but one view lags and at 23-24 two views flicker back to 1
     votes = np.ones((3, 60), np.int64)

@@ -74,7 +74,7 @@ class LiveAnalysis:
 
             self.models = StageModels(stage_models)
             n_stable = max(2, round(settings.stages.n_stable * tap_fps / fps))
-            self.filter = StageFilter(n_stable, self.models.mode)
+            self.filter = StageFilter(n_stable, self.models.mode, settings.stages.tolerance)
         self.area: int | None = None
         self._t0: int | None = None
         self._last_ms = -1

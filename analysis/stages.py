@@ -1,16 +1,17 @@
 """Stages step: the assembly stage at every frame set from all views (thesis 3.2.3-3.2.4).
 
 Every view's fixture crop is classified; a *consensus* exists when all views agree (or a majority,
-by setting). In ``group`` mode the active stage k moves forward after ``n_stable`` consecutive
-frame sets of consensus k+1, backward after as many of k-1 (rework, flagged); the end cells cover
-two stages. A view's stage at active stage k is read from the active cell k alone (``fusion =
-"active"``, the thesis) or from the vote of the cells that know both stages of each question
+by setting). In ``group`` mode the active stage k moves forward after ``n_stable`` frame sets of
+consensus k+1, backward after as many of k-1 (rework, flagged), a run surviving up to
+``tolerance`` frame sets in a row that do not show its stage; the end cells cover two stages. A
+view's stage at active stage k is read from the active cell k alone (``fusion = "active"``, the
+thesis) or from the vote of the cells that know both stages of each question
 (``"neighbours"``: cells k and k+1 on whether part k+1 is placed, cells k-1 and k on whether part k
 came out; :func:`neighbour_vote`). ``single`` mode uses one model over all stages with the same
 stability filter. The models run on every ``every``-th frame set, batched; a frame set in between
 takes the prediction of the nearest one that ran. Offline, each confirmed transition is dated at
-the change point of the views' votes (:func:`redate_onsets`) or at the first frame set of its
-stable run. Output ``analysis/stages.parquet`` (per-view class and probability, consensus, active
+the change point of the views' probabilities of the new stage or of their votes
+(:func:`redate_onsets`), or at the first frame set of its stable run. Output ``analysis/stages.parquet`` (per-view class and probability, consensus, active
 stage) and ``analysis/stages.json`` (transitions).
 """
 
@@ -68,44 +69,56 @@ class StageFilter:
     """The stability filter and sliding rule, one consensus at a time (offline and live share it).
 
     Only a consensus different from the active stage counts; in group mode a cell knows only
-    k - 1 and k + 1. After ``n_stable`` consecutive frame sets of the same such consensus the active
-    stage becomes it.
+    k - 1 and k + 1. After ``n_stable`` frame sets of the same such consensus the active stage
+    becomes it. A run survives up to ``tolerance`` frame sets in a row that do not show its stage
+    (no consensus, the active stage, or another one); they are not counted. ``tolerance = 0`` is
+    the thesis's run of consecutive frame sets.
     """
 
     n_stable: int
     mode: str
+    tolerance: int = 0
     state: int = 1
     _run_stage: int | None = None
-    _run: int = 0
+    _run: int = 0  # frame sets of the run that showed its stage
+    _span: int = 0  # frame sets since the run's first one, its first and the tolerated ones included
+    _miss: int = 0  # tolerated frame sets in a row, just now
 
     def step(self, c: int | None) -> tuple[int, int, int] | None:
         """Feed the consensus of one frame set (``None``: none); on a confirmed transition return
-        ``(from, to, run_length)``."""
-        if c is None or c == self.state or (self.mode == "group" and abs(c - self.state) != 1):
-            self._run_stage, self._run = None, 0
+        ``(from, to, span)``, ``span`` the frame sets from the run's first one to this one."""
+        counts = c is not None and c != self.state and (self.mode != "group" or abs(c - self.state) == 1)
+        if counts and c == self._run_stage:
+            self._run, self._span, self._miss = self._run + 1, self._span + 1, 0
+        elif self._run_stage is not None and self._miss < self.tolerance:
+            self._span, self._miss = self._span + 1, self._miss + 1
             return None
-        self._run = self._run + 1 if c == self._run_stage else 1
-        self._run_stage = c
+        elif counts:
+            self._run_stage, self._run, self._span, self._miss = c, 1, 1, 0
+        else:
+            self._run_stage, self._run, self._span, self._miss = None, 0, 0, 0
+            return None
         if self._run < self.n_stable:
             return None
-        out = (self.state, c, self._run)
-        self.state, self._run_stage, self._run = c, None, 0
+        out = (self.state, c, self._span)
+        self.state, self._run_stage, self._run, self._span, self._miss = c, None, 0, 0, 0
         return out
 
 
-def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_stable: int, mode: str) -> StageTimeline:
+def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_stable: int, mode: str, tolerance: int = 0) -> StageTimeline:
     """Apply the stability filter and the sliding rule (:class:`StageFilter`) over ``T`` frame sets.
 
     ``consensus_at(k, t)`` is the consensus of the model for active stage ``k`` at frame set ``t``
     (``None``: no consensus; the same model for every ``k`` in single mode), asked for in time
     order, so a caller can compute it lazily: only the active cell's model runs. A transition is
-    *confirmed* at the ``n_stable``-th frame set of the run (``confirmed_index``: what a live view
-    can know) and dated from the run's first frame set (``set_index``: the active timeline changes there).
+    *confirmed* at the ``n_stable``-th frame set of the run that shows its stage (``confirmed_index``:
+    what a live view can know) and dated from the run's first frame set (``set_index``: the active
+    timeline changes there). ``tolerance``: see :class:`StageFilter`.
     """
     active = np.empty(T, np.int64)
     used = np.empty(T, np.int64)
     cons = np.ma.masked_all(T, dtype=np.int64)
-    filt = StageFilter(n_stable, mode)
+    filt = StageFilter(n_stable, mode, tolerance)
     transitions = []
     for t in range(T):  # a state machine: each frame set depends on the state the last one left
         used[t] = filt.state
@@ -114,8 +127,8 @@ def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_
             cons[t] = c
         step = filt.step(c)
         if step is not None:
-            before, after, run = step
-            onset = t - run + 1
+            before, after, span = step
+            onset = t - span + 1
             kind = "forward" if after > before else "backward (rework)"
             transitions.append({"set_index": onset, "confirmed_index": t, "from": before, "to": after, "kind": kind})
             active[onset:t] = after  # offline, the new stage is dated from the first frame set of its stable run
@@ -135,6 +148,23 @@ def nearest_sample(chosen: np.ndarray, T: int) -> np.ndarray:
     return np.where(np.abs(chosen[right] - t) < np.abs(t - chosen[left]), right, left)
 
 
+def toward(k: int, forward: bool, probs: Mapping[int, np.ndarray]) -> np.ndarray:
+    """``(...)`` probability that a view shows a stage beyond ``k`` (``forward``) or before it.
+
+    ``probs[c]`` is cell ``c``'s ``(..., n_stages)`` per-stage probabilities (:meth:`StageModels.scores`).
+    One cell (the active cell alone, or a single model): its own. Several: the mean over the cells
+    that know both stages of the question, ``k`` and ``k + 1`` forward, ``k - 1`` and ``k`` backward,
+    among those given (:func:`neighbour_vote`).
+    """
+    if len(probs) == 1:
+        asked = list(probs.values())
+    else:
+        asked = [probs[c] for c in ((k, k + 1) if forward else (k - 1, k)) if c in probs]
+        if not asked:
+            raise ValueError(f"probs: expected cell {k} or {k + 1 if forward else k - 1} among the cells, got {sorted(probs)}")
+    return np.mean([p[..., k:].sum(axis=-1) if forward else p[..., : k - 1].sum(axis=-1) for p in asked], axis=0)  # column s - 1 is stage s
+
+
 def neighbour_vote(k: int, probs: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """A view's stage at active stage ``k`` from the group cells around it, and its probability.
 
@@ -149,9 +179,7 @@ def neighbour_vote(k: int, probs: Mapping[int, np.ndarray]) -> tuple[np.ndarray,
     """
     if k not in probs:
         raise ValueError(f"probs: expected the active cell {k} among the cells, got {sorted(probs)}")
-    beyond = [probs[c][..., k:].sum(axis=-1) for c in (k, k + 1) if c in probs]  # column s - 1 is stage s: stages > k
-    before = [probs[c][..., : k - 1].sum(axis=-1) for c in (k - 1, k) if c in probs]
-    f, b = np.mean(beyond, axis=0), np.mean(before, axis=0)
+    f, b = toward(k, True, probs), toward(k, False, probs)
     forward = (f > 0.5) & (f >= b)
     backward = ~forward & (b > 0.5)
     stage = np.where(forward, k + 1, np.where(backward, k - 1, k))
@@ -175,30 +203,45 @@ def read_stage(k: int, probs: Mapping[int, np.ndarray], fusion: str) -> tuple[np
     return neighbour_vote(k, probs)
 
 
-def redate_onsets(timeline: StageTimeline, per_view: np.ma.MaskedArray) -> StageTimeline:
-    """Date each transition at the change point of the views' votes, offline.
+Evidence = Callable[[int, int, int, int], tuple[np.ndarray, np.ndarray]]
+"""``(a, b, lo, hi) -> (old, new)``: ``(V, hi - lo)`` weights of each view for stage ``a`` and for ``b``
+at frame sets ``lo .. hi - 1`` (0 where a view has no image)."""
 
-    ``per_view`` is the ``(V, T)`` stage each view gave at each frame set as read for the stage then
-    active (``timeline.used``; masked: no image). For the transition from ``a`` to ``b`` confirmed at
-    ``c``, over the frame sets since the previous confirmation (``w0 .. c``), the onset ``s`` maximises
-    the votes for ``a`` before ``s`` plus the votes for ``b`` from ``s`` on (a step fitted to the votes);
-    of a run of equally good onsets (frame sets with votes for neither) the middle one is taken. A
-    flicker just after the change (a view or a frame set that still shows the old stage) then no
-    longer dates the transition at the end of the flicker. ``run_index`` keeps the first frame set of
-    the stable run (the earlier dating); the fitted onset is never later, since in the run most
-    views vote ``b``. The confirmation (``confirmed_index``) and what was read are unchanged.
+
+def vote_evidence(per_view: np.ma.MaskedArray) -> Evidence:
+    """:data:`Evidence` from the views' votes: ``per_view`` is the ``(V, T)`` stage each view gave at
+    each frame set as read for the stage then active (masked: no image); a vote for ``a`` weighs 1
+    for ``a``, one for ``b`` 1 for ``b``, any other 0 for both."""
+    per_view = check_shape("per_view", per_view, ("V", "T"))
+    data, have = np.ma.getdata(per_view), ~np.ma.getmaskarray(per_view)
+
+    def evidence(a: int, b: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        return have[:, lo:hi] & (data[:, lo:hi] == a), have[:, lo:hi] & (data[:, lo:hi] == b)
+
+    return evidence
+
+
+def redate_onsets(timeline: StageTimeline, evidence: Evidence) -> StageTimeline:
+    """Date each transition at the change point of the views' evidence, offline.
+
+    For the transition from ``a`` to ``b`` confirmed at ``c``, over the frame sets since the previous
+    confirmation (``w0 .. c``), the onset ``s`` maximises the weight for ``a`` before ``s`` plus the
+    weight for ``b`` from ``s`` on (a step fitted to the views; :func:`vote_evidence`, or
+    :meth:`LazyCells.evidence`: the views' probabilities); of a run of equally good onsets (frame sets
+    with weight for neither) the middle one is taken. A flicker just after the change (a view or a
+    frame set that still shows the old stage) then no longer dates the transition at the end of the
+    flicker. ``run_index`` keeps the first frame set of the stable run (the earlier dating). The
+    confirmation (``confirmed_index``) and what was read are unchanged.
     """
     T = len(timeline.active)
-    per_view = check_shape("per_view", per_view, ("V", T))
-    data, have = np.ma.getdata(per_view), ~np.ma.getmaskarray(per_view)
     active = np.full(T, timeline.active[0] if not timeline.transitions else timeline.transitions[0]["from"], np.int64)
     transitions, w0 = [], 0
     for tr in timeline.transitions:
         c, a, b = tr["confirmed_index"], tr["from"], tr["to"]
-        old = np.sum(have[:, w0 : c + 1] & (data[:, w0 : c + 1] == a), axis=0)
-        new = np.sum(have[:, w0 : c + 1] & (data[:, w0 : c + 1] == b), axis=0)
-        score = np.concatenate([[0], np.cumsum(old)[:-1]]) + np.cumsum(new[::-1])[::-1]  # onset at w0 .. c: votes for a before it, for b from it on
-        best = np.flatnonzero(score == score.max())
+        old, new = (np.asarray(x, float) for x in evidence(a, b, w0, c + 1))
+        old, new = check_shape("old", old, ("V", c + 1 - w0)).sum(axis=0), check_shape("new", new, (old.shape[0], c + 1 - w0)).sum(axis=0)
+        score = np.concatenate([[0], np.cumsum(old)[:-1]]) + np.cumsum(new[::-1])[::-1]  # onset at w0 .. c: weight for a before it, for b from it on
+        best = np.flatnonzero(np.isclose(score, score.max(), rtol=0, atol=1e-9))
         block = np.split(best, np.flatnonzero(np.diff(best) > 1) + 1)[-1]  # the latest run of equal maxima
         onset = w0 + int(block[(len(block) - 1) // 2])
         transitions.append({**tr, "set_index": onset, "run_index": tr["set_index"]})
@@ -262,14 +305,29 @@ class LazyCells:
                 self.evaluated += len(use)
         self.done[cell][cols] = True
 
-    def read(self, k: int, cols: np.ndarray) -> tuple[np.ma.MaskedArray, np.ndarray]:
-        """``(V, n)`` per-view stage (masked: no image) and probability (NaN: no image) for active stage
-        ``k`` (single: any) at the chosen columns ``cols`` ``(n,)``."""
+    def _ensure(self, k: int, cols: np.ndarray) -> list[int]:
+        """Compute the cells read at active stage ``k`` where still missing at ``cols``; return them."""
         cells = window_cells(self.models, k, self.fusion)
         for c in cells:
             for j in np.unique(cols[~self.done[c][cols]]):  # a chunk from the first missing column on, then the next still missing
                 if not self.done[c][j]:
                     self._compute(c, int(j))
+        return cells
+
+    def evidence(self, a: int, b: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """:data:`Evidence` from the probabilities: each view's probability ``q`` of a stage on ``b``'s
+        side of ``a`` (:func:`toward`, over the cells read at active stage ``a``) weighs for ``b``, and
+        ``1 - q`` for ``a``, at frame sets ``lo .. hi - 1`` (``(V, hi - lo)``; 0 where no image)."""
+        cols = self.col[lo:hi]
+        cells = self._ensure(a, cols)
+        q = toward(a, b > a, {c: self.probs[c][:, cols] for c in cells})
+        have = self.have[:, cols]
+        return np.where(have, 1.0 - q, 0.0), np.where(have, q, 0.0)
+
+    def read(self, k: int, cols: np.ndarray) -> tuple[np.ma.MaskedArray, np.ndarray]:
+        """``(V, n)`` per-view stage (masked: no image) and probability (NaN: no image) for active stage
+        ``k`` (single: any) at the chosen columns ``cols`` ``(n,)``."""
+        cells = self._ensure(k, cols)
         stage, conf = read_stage(k, {c: self.probs[c][:, cols] for c in cells}, self.fusion)
         have = self.have[:, cols]
         return np.ma.array(stage, mask=~have), np.where(have, conf, np.nan)
@@ -297,14 +355,16 @@ class LazyCells:
 
 def infer(models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, settings) -> tuple[StageTimeline, LazyCells]:
     """The stage timeline: the active cell's model or its neighbours' vote (group) or the single
-    model, consensus, stability filter, and (``settings.onset == "fit"``) :func:`redate_onsets`."""
+    model, consensus, stability filter, and (``settings.onset``: ``soft`` or ``fit``) :func:`redate_onsets`."""
     cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.fusion)
     if models.mode == "single":
-        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single")
+        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single", settings.tolerance)
     else:
-        timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group")
-    if settings.onset == "fit":
-        timeline = redate_onsets(timeline, cells.views_over(timeline.used)[0])
+        timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group", settings.tolerance)
+    if settings.onset == "soft":
+        timeline = redate_onsets(timeline, cells.evidence)
+    elif settings.onset == "fit":
+        timeline = redate_onsets(timeline, vote_evidence(cells.views_over(timeline.used)[0]))
     return timeline, cells
 
 

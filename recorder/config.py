@@ -88,7 +88,13 @@ class SmoothingSettings:
 class StageSettings:
     """Multi-view sliding YOLO group state logic (thesis 3.2.4)."""
 
-    n_stable: int = _setting(10, "consecutive frame sets of a non-central consensus before a transition (thesis: 10)", min=1)
+    n_stable: int = _setting(10, "frame sets of a non-central consensus before a transition (thesis: 10)", min=1)
+    tolerance: int = _setting(
+        1,
+        "frame sets in a row that may interrupt a stable run (no consensus, or another one) without breaking it; not counted "
+        "(default 1, by measurement: one misread frame set no longer restarts the run; thesis: 0, a run of consecutive frame sets)",
+        min=0,
+    )
     consensus: Literal["all", "majority"] = _setting(
         "majority", "how many views must agree: a majority (default, by measurement: one occluded view no longer blocks a transition) or all (thesis)"
     )
@@ -101,10 +107,10 @@ class StageSettings:
         "group: how a view's stage is read at active stage k: neighbours (default, by measurement) asks whether part k+1 is placed of the cells "
         "k and k+1 together and whether part k came out of the cells k-1 and k; active: the active cell alone (thesis)",
     )
-    onset: Literal["fit", "run"] = _setting(
-        "fit",
-        "offline dating of a confirmed transition: fit (default, by measurement) at the change point of the views' votes since the previous "
-        "transition; run: at the first frame set of the stable run",
+    onset: Literal["soft", "fit", "run"] = _setting(
+        "soft",
+        "offline dating of a confirmed transition: soft (default, by measurement) at the change point of the views' probabilities of the new "
+        "stage since the previous transition; fit: of the views' votes; run: at the first frame set of the stable run (thesis)",
     )
 
 

@@ -171,6 +171,24 @@ def test_consensus_and_state_machine() -> None:
     assert [(t["from"], t["to"]) for t in single.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3), (3, 1)]
 
 
+def test_a_tolerated_frame_set_neither_breaks_nor_counts() -> None:
+    from analysis.stages import run_state_machine
+
+    one = np.ma.array([1] * 5 + [2] * 6 + [0] + [2] * 4 + [1] * 3, mask=[False] * 11 + [True] + [False] * 7)  # one frame set without consensus
+    central = np.ma.array([1] * 5 + [2] * 6 + [1] + [2] * 4 + [1] * 3)  # one of the active stage
+    two = np.ma.array([1] * 5 + [2] * 6 + [1, 3] + [2] * 10 + [1] * 3)  # two in a row (3 is no neighbour of 1)
+    for seq in (one, central):
+        assert run_state_machine(sequence_lookup(seq), len(seq), 10, "group").transitions == []  # the thesis: the run restarts
+        tl = run_state_machine(sequence_lookup(seq), len(seq), 10, "group", tolerance=1)
+        assert [(t["from"], t["to"], t["set_index"], t["confirmed_index"]) for t in tl.transitions] == [(1, 2, 5, 15)]  # 10 counted, dated at the run's start
+        assert tl.active[4] == 1 and tl.active[5:16].tolist() == [2] * 11
+        assert run_state_machine(sequence_lookup(seq), len(seq), 11, "group", tolerance=1).transitions == []  # the tolerated one did not count
+    tl = run_state_machine(sequence_lookup(two), len(two), 10, "group", tolerance=1)
+    assert [(t["set_index"], t["confirmed_index"]) for t in tl.transitions] == [(13, 22)]  # broken by two in a row: the later run alone
+    tl = run_state_machine(sequence_lookup(two), len(two), 10, "group", tolerance=2)
+    assert [(t["set_index"], t["confirmed_index"]) for t in tl.transitions] == [(5, 16)]
+
+
 def test_training_defaults_depend_on_the_mode() -> None:
     from analysis.stage_models import training_defaults
 
@@ -215,7 +233,7 @@ def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
 
 
 def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
-    from analysis.stages import consensus, redate_onsets, run_state_machine
+    from analysis.stages import consensus, redate_onsets, run_state_machine, vote_evidence
 
     # three views; stage 2 from frame set 20, but one view lags and at 23-24 two views flicker back to 1
     votes = np.ones((3, 60), np.int64)
@@ -225,7 +243,7 @@ def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
     per_view = np.ma.array(votes)
     tl = run_state_machine(sequence_lookup(consensus(per_view, "majority")), 60, 10, "group")
     assert [(t["set_index"], t["confirmed_index"]) for t in tl.transitions] == [(25, 34)]  # the stable run starts after the flicker
-    fit = redate_onsets(tl, per_view)
+    fit = redate_onsets(tl, vote_evidence(per_view))
     assert [(t["set_index"], t["run_index"], t["confirmed_index"]) for t in fit.transitions] == [(20, 25, 34)]
     assert fit.active[:20].tolist() == [1] * 20 and fit.active[20:].tolist() == [2] * 40
     # frame sets without any image between the stages: the middle of the gap
@@ -233,21 +251,62 @@ def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
     gap[:, 20:26] = 2
     gap[:, 14:20] = np.ma.masked
     tl = run_state_machine(sequence_lookup(consensus(gap, "majority")), 60, 10, "group")
-    assert redate_onsets(tl, gap).transitions[0]["set_index"] == 17  # every onset from 14 to 20 fits the votes as well: the middle
+    assert redate_onsets(tl, vote_evidence(gap)).transitions[0]["set_index"] == 17  # every onset from 14 to 20 fits the votes as well: the middle
     # over random votes the fitted onset is never after the stable run's start, and rework is dated the same way
     rng = np.random.default_rng(0)
     truth = np.repeat([1, 2, 3, 2, 3, 4], 30)
     noisy = np.where(rng.random((3, truth.size)) < 0.25, truth + rng.choice([-1, 1], (3, truth.size)), truth)
     per_view = np.ma.array(noisy)
     tl = run_state_machine(sequence_lookup(consensus(per_view, "majority")), truth.size, 5, "single")
-    fit = redate_onsets(tl, per_view)
+    fit = redate_onsets(tl, vote_evidence(per_view))
     assert [t["to"] for t in tl.transitions] == [2, 3, 2, 3, 4]
     assert all(f["set_index"] <= t["set_index"] for f, t in zip(fit.transitions, tl.transitions, strict=True))
     changes = np.array([30, 60, 90, 120, 150])
     assert np.abs([t["set_index"] for t in fit.transitions] - changes).max() <= 2  # the stable runs start up to 10 late (160 for 150)
     assert np.mean(fit.active == truth) >= np.mean(np.asarray(tl.active) == truth)
-    with pytest.raises(ValueError, match=r"per_view: expected shape \(V, 180\)"):
-        redate_onsets(tl, per_view[:, :10])
+    with pytest.raises(ValueError, match=r"old: expected shape \(V, 38\), got \(3, 37\)"):
+        redate_onsets(tl, lambda a, b, lo, hi: vote_evidence(per_view)(a, b, lo, hi - 1))
+
+
+class _TableModels:
+    """Stands in for :class:`StageModels` in :class:`analysis.stages.LazyCells`: ``scores`` looks the
+    per-stage probabilities up in a table; an input image is its ``(view, frame set)`` index."""
+
+    def __init__(self, mode: str, table: dict[int, np.ndarray]) -> None:
+        self.mode, self.n_stages, self.table, self.models = mode, table[min(table)].shape[-1], table, dict.fromkeys(table)
+
+    def scores(self, cell: int, images: np.ndarray) -> np.ndarray:
+        return self.table[cell][images[:, 0], images[:, 1]]
+
+
+def test_soft_onsets_weigh_the_views_probabilities() -> None:
+    from analysis.stages import infer, toward
+    from recorder.config import StageSettings
+
+    # one model, three views; stage 1 (at 14-15 with 0.3 for stage 3), at 16-19 every view's best guess
+    # is 3 (neither 1 nor 2, 0.9), then stage 2
+    p = np.zeros((3, 50, 6))
+    p[:, :14, 0] = 1.0
+    p[:, 14:16, [0, 2]] = [0.7, 0.3]
+    p[:, 16:20, [0, 2]] = [0.1, 0.9]
+    p[:, 20:, 1] = 1.0
+    T = p.shape[1]
+    index = np.stack(np.broadcast_arrays(np.arange(3)[:, None], np.arange(T)[None, :]), axis=-1)  # (V, T, 2)
+    onsets = {}
+    for onset in ("soft", "fit", "run"):
+        settings = dataclasses.replace(StageSettings(), onset=onset, tolerance=0)
+        tl, _ = infer(_TableModels("single", {0: p}), index, np.ones((3, T), bool), np.arange(T), T, settings)
+        assert [(t["from"], t["to"], t["confirmed_index"]) for t in tl.transitions] == [(1, 2, 29)]
+        onsets[onset] = tl.transitions[0]["set_index"]
+    # the votes fit every onset from 16 to 20 equally (none for 1 or 2), their middle is 18; the
+    # probabilities of a stage beyond 1 (0.3, then 0.9) place the change at 16
+    assert onsets == {"soft": 16, "fit": 18, "run": 20}
+    assert toward(1, True, {0: p[0, 15]}) == pytest.approx(0.3) and toward(3, False, {0: p[0, 15]}) == pytest.approx(0.7)
+    # a group: the mean over the two cells that know both stages of the question
+    cells = {2: np.eye(6)[[1]] * 0.6 + np.eye(6)[[2]] * 0.4, 3: np.eye(6)[[2]] * 0.2 + np.eye(6)[[3]] * 0.8, 4: np.eye(6)[[3]] * 0.5 + np.eye(6)[[2]] * 0.5}
+    assert toward(3, True, cells)[0] == pytest.approx((0.8 + 0.5) / 2) and toward(3, False, cells)[0] == pytest.approx((0.6 + 0.0) / 2)
+    with pytest.raises(ValueError, match="cell 3 or 4"):
+        toward(3, True, {1: cells[2], 2: cells[2]})
 
 
 def test_frame_sets_between_samples_take_the_nearest() -> None:

@@ -11,8 +11,9 @@ came out; :func:`neighbour_vote`). ``single`` mode uses one model over all stage
 stability filter. The models run on every ``every``-th frame set, batched; a frame set in between
 takes the prediction of the nearest one that ran. Offline, each confirmed transition is dated at
 the change point of the views' probabilities of the new stage or of their votes
-(:func:`redate_onsets`), or at the first frame set of its stable run. Output ``analysis/stages.parquet`` (per-view class and probability, consensus, active
-stage) and ``analysis/stages.json`` (transitions).
+(:func:`redate_onsets`), or at the first frame set of its stable run. Output
+``analysis/stages.parquet`` (per-view class and probability, consensus, active stage) and
+``analysis/stages.json`` (transitions).
 """
 
 from __future__ import annotations

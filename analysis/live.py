@@ -22,7 +22,7 @@ from analysis.actions import PALM, in_area
 from analysis.fusion import fuse_points
 from analysis.hand_model import resolve
 from analysis.keypoints2d import landmarker_options
-from analysis.stages import StageFilter, consensus, read_stage, window_cells
+from analysis.stages import StageFilter, views_consensus, window_cells
 from recorder.config import Procedure
 from recorder.guidance import Trigger
 from recorder.rig import Rig
@@ -103,8 +103,8 @@ class LiveAnalysis:
             return None
         inputs = np.stack([self.models.prepare(images[cam.name], cam, self.procedure) for cam in cams])
         k, fusion = self.filter.state, self.procedure.settings.stages.fusion
-        pred, _ = read_stage(k, {c: self.models.scores(c, inputs) for c in window_cells(self.models, k, fusion)}, fusion)
-        cons = consensus(np.ma.masked_array(pred[:, None]), self.procedure.settings.stages.consensus)
+        probs = {c: self.models.scores(c, inputs)[:, None] for c in window_cells(self.models, k, fusion)}  # (V, 1, n_stages)
+        cons = views_consensus(k, probs, np.ones((len(cams), 1), bool), self.procedure.settings.stages.consensus, fusion)
         return None if np.ma.getmaskarray(cons)[0] else int(cons[0])
 
     def on_frame_set(self, host_time_ns: int, images: Mapping[str, np.ndarray]) -> Sequence[Trigger]:

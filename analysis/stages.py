@@ -1,7 +1,7 @@
 """Stages step: the assembly stage at every frame set from all views (thesis 3.2.3-3.2.4).
 
 Every view's fixture crop is classified; a *consensus* exists when all views agree (or a majority,
-by setting). In ``group`` mode the active stage k moves forward after ``n_stable`` frame sets of
+or the stage the views' mean probabilities give, by setting). In ``group`` mode the active stage k moves forward after ``n_stable`` frame sets of
 consensus k+1, backward after as many of k-1 (rework, flagged), a run surviving up to
 ``tolerance`` frame sets in a row that do not show its stage; the end cells cover two stages. A
 view's stage at active stage k is read from the active cell k alone (``fusion = "active"``, the
@@ -204,6 +204,24 @@ def read_stage(k: int, probs: Mapping[int, np.ndarray], fusion: str) -> tuple[np
     return neighbour_vote(k, probs)
 
 
+def views_consensus(k: int, probs: Mapping[int, np.ndarray], have: np.ndarray, rule: str, fusion: str) -> np.ma.MaskedArray:
+    """``(n,)`` consensus at active stage ``k`` (masked: none) from the cells' ``(V, n, n_stages)``
+    per-view probabilities ``probs`` (:func:`window_cells`) and ``(V, n)`` presence ``have``.
+
+    ``all`` and ``majority``: of the stages the views read (:func:`read_stage`, :func:`consensus`);
+    ``mean``: the stage read from the views' mean probabilities, so one confident view outweighs
+    two hesitant ones (masked where no view has an image).
+    """
+    have = check_shape("have", np.asarray(have, bool), ("V", "n"))
+    if rule != "mean":
+        stage, _ = read_stage(k, probs, fusion)
+        return consensus(np.ma.array(stage, mask=~have), rule)
+    n = have.sum(axis=0)
+    mean = {c: np.where(have[..., None], p, 0.0).sum(axis=0) / np.maximum(n, 1)[:, None] for c, p in probs.items()}
+    stage, _ = read_stage(k, mean, fusion)
+    return np.ma.array(stage, mask=n == 0)
+
+
 Evidence = Callable[[int, int, int, int], tuple[np.ndarray, np.ndarray]]
 """``(a, b, lo, hi) -> (old, new)``: ``(V, hi - lo)`` weights of each view for stage ``a`` and for ``b``
 at frame sets ``lo .. hi - 1`` (0 where a view has no image)."""
@@ -350,7 +368,9 @@ class LazyCells:
         j = self.col[t]
         if j < 0:
             return None
-        c = consensus(self.read(cell, np.array([j]))[0], self.rule)
+        cols = np.array([j])
+        cells = self._ensure(cell, cols)
+        c = views_consensus(cell, {k: self.probs[k][:, cols] for k in cells}, self.have[:, cols], self.rule, self.fusion)
         return None if np.ma.getmaskarray(c)[0] else int(np.ma.getdata(c)[0])
 
 

@@ -95,8 +95,11 @@ class StageSettings:
         "(default 1, by measurement: one misread frame set no longer restarts the run; thesis: 0, a run of consecutive frame sets)",
         min=0,
     )
-    consensus: Literal["all", "majority"] = _setting(
-        "majority", "how many views must agree: a majority (default, by measurement: one occluded view no longer blocks a transition) or all (thesis)"
+    consensus: Literal["all", "majority", "mean"] = _setting(
+        "mean",
+        "how the views' stages make one: mean (default, by measurement), the stage read from the views' mean probabilities, so one confident "
+        "view outweighs two hesitant ones; majority, more than half of the views agree (one occluded view no longer blocks a transition); "
+        "all, every view agrees (thesis)",
     )
     models: str = _setting("", "folder written by `asmcheck train stages` (relative paths: to the working directory); empty: no stage step")
     every: int = _setting(

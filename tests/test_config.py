@@ -80,7 +80,7 @@ def _dump(data: dict) -> str:
         (lambda d: d["settings"]["fusion"].update(depth_wieght=0.3), r"unknown key 'settings\.fusion\.depth_wieght' \(did you mean 'depth_weight'\?\)"),
         (lambda d: d["settings"]["smoothing"].update(window="five"), r"settings\.smoothing\.window: expected an integer, got 'five'"),
         (lambda d: d["settings"]["keypoints"].update(detection_confidence=1.5), r"detection_confidence: expected a number >= 0\.0 and <= 1\.0, got 1\.5"),
-        (lambda d: d["settings"]["stages"].update(consensus="most"), r"settings\.stages\.consensus: expected one of 'all', 'majority', got 'most'"),
+        (lambda d: d["settings"]["stages"].update(consensus="most"), r"settings\.stages\.consensus: expected one of 'all', 'majority', 'mean', got 'most'"),
         (lambda d: d["settings"]["sync"].update(tolerance_periods=0), r"tolerance_periods: expected a number > 0\.0 and <= 1\.0"),
         (lambda d: d["actions"][2].update(area=9), r"actions\[2\]\.area: no work area with id 9"),
         (lambda d: d["actions"].pop(), "expected 5 actions"),

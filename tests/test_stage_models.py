@@ -171,6 +171,26 @@ def test_consensus_and_state_machine() -> None:
     assert [(t["from"], t["to"]) for t in single.transitions] == [(1, 2), (2, 1), (1, 2), (2, 3), (3, 1)]
 
 
+def test_the_mean_consensus_lets_a_confident_view_outweigh_two_hesitant_ones() -> None:
+    from analysis.stages import views_consensus
+
+    # active stage 2 of a group (cells 1, 2, 3); three views at two frame sets
+    p = np.zeros((3, 2, 6))
+    p[:, 0, [1, 2]] = [[0.45, 0.55], [0.45, 0.55], [1.0, 0.0]]  # two views hardly see part 3, one clearly does not
+    p[:, 1, [1, 2]] = [[0.2, 0.8], [0.3, 0.7], [0.6, 0.4]]  # two see it, one hesitates
+    probs = {1: p, 2: p, 3: p}
+    have = np.ones((3, 2), bool)
+    assert views_consensus(2, probs, have, "majority", "neighbours").tolist() == [3, 3]
+    assert views_consensus(2, probs, have, "mean", "neighbours").tolist() == [2, 3]  # frame set 0: p(3) 0.37 in the mean
+    assert views_consensus(2, probs, have, "all", "neighbours").tolist() == [None, None]
+    have[2] = False  # without the third view both agree
+    assert views_consensus(2, probs, have, "mean", "neighbours").tolist() == [3, 3]
+    assert views_consensus(2, probs, np.zeros((3, 2), bool), "mean", "neighbours").tolist() == [None, None]
+    assert views_consensus(0, {0: p}, np.ones((3, 2), bool), "mean", "active").tolist() == [2, 3]  # a single model: its mean's best stage
+    with pytest.raises(ValueError, match=r"have: expected shape \(V, n\)"):
+        views_consensus(2, probs, np.ones(3, bool), "mean", "neighbours")
+
+
 def test_a_tolerated_frame_set_neither_breaks_nor_counts() -> None:
     from analysis.stages import run_state_machine
 

@@ -42,8 +42,10 @@ def consensus(pred: np.ndarray, rule: str) -> np.ma.MaskedArray:
     """``(V, T)`` per-view stages (masked = no prediction) -> ``(T,)`` consensus (masked = none).
 
     ``all``: every view that predicted agrees and all views predicted; ``majority``: more than
-    half of the views agree.
+    half of the views agree (``mean`` needs the probabilities: :func:`views_consensus`).
     """
+    if rule not in ("all", "majority"):
+        raise ValueError(f"rule: expected all or majority, got {rule!r}")
     V, T = pred.shape
     data = np.ma.getdata(pred)
     have = ~np.ma.getmaskarray(pred)

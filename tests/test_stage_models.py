@@ -102,11 +102,11 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         np.testing.assert_array_equal(timeline.active, evaluate_session(models, tiny_sessions[1], proc, settings).active)
     if HAVE_HAND_MODEL:  # the live view reads the views as the stages step does (active stage 1 at the start)
         from analysis.live import LiveAnalysis
-        from analysis.stages import consensus
 
         live = LiveAnalysis(session.rig(), proc, stage_models=tmp_path / "group")
         frames = {n: list(session.frames(n, 0, int(sets.frame_index[n].data[0]) + 1))[-1] for n in names}  # frame set 0
-        assert live.stage_consensus(frames) == consensus(cells.read(1, np.array([0]))[0], proc.settings.stages.consensus).tolist()[0]
+        assert cells.fusion == proc.settings.stages.fusion and cells.rule == proc.settings.stages.consensus
+        assert live.stage_consensus(frames) == cells.consensus_at(1, 0)
         live.close()
     with pytest.raises(AsmcheckError, match="already exists and is not empty"):
         train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64)

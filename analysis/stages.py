@@ -326,30 +326,29 @@ class LazyCells:
                 self.evaluated += len(use)
         self.done[cell][cols] = True
 
-    def _ensure(self, k: int, cols: np.ndarray) -> list[int]:
-        """Compute the cells read at active stage ``k`` where still missing at ``cols``; return them."""
+    def _window(self, k: int, cols: np.ndarray) -> dict[int, np.ndarray]:
+        """The ``(V, n, n_stages)`` probabilities at ``cols`` of the cells read at active stage ``k``
+        (:func:`window_cells`), computed where still missing."""
         cells = window_cells(self.models, k, self.fusion)
         for c in cells:
             for j in np.unique(cols[~self.done[c][cols]]):  # a chunk from the first missing column on, then the next still missing
                 if not self.done[c][j]:
                     self._compute(c, int(j))
-        return cells
+        return {c: self.probs[c][:, cols] for c in cells}
 
     def evidence(self, a: int, b: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
         """:data:`Evidence` from the probabilities: each view's probability ``q`` of a stage on ``b``'s
         side of ``a`` (:func:`toward`, over the cells read at active stage ``a``) weighs for ``b``, and
         ``1 - q`` for ``a``, at frame sets ``lo .. hi - 1`` (``(V, hi - lo)``; 0 where no image)."""
         cols = self.col[lo:hi]
-        cells = self._ensure(a, cols)
-        q = toward(a, b > a, {c: self.probs[c][:, cols] for c in cells})
+        q = toward(a, b > a, self._window(a, cols))
         have = self.have[:, cols]
         return np.where(have, 1.0 - q, 0.0), np.where(have, q, 0.0)
 
     def read(self, k: int, cols: np.ndarray) -> tuple[np.ma.MaskedArray, np.ndarray]:
         """``(V, n)`` per-view stage (masked: no image) and probability (NaN: no image) for active stage
         ``k`` (single: any) at the chosen columns ``cols`` ``(n,)``."""
-        cells = self._ensure(k, cols)
-        stage, conf = read_stage(k, {c: self.probs[c][:, cols] for c in cells}, self.fusion)
+        stage, conf = read_stage(k, self._window(k, cols), self.fusion)
         have = self.have[:, cols]
         return np.ma.array(stage, mask=~have), np.where(have, conf, np.nan)
 
@@ -371,8 +370,7 @@ class LazyCells:
         if j < 0:
             return None
         cols = np.array([j])
-        cells = self._ensure(cell, cols)
-        c = views_consensus(cell, {k: self.probs[k][:, cols] for k in cells}, self.have[:, cols], self.rule, self.fusion)
+        c = views_consensus(cell, self._window(cell, cols), self.have[:, cols], self.rule, self.fusion)
         return None if np.ma.getmaskarray(c)[0] else int(np.ma.getdata(c)[0])
 
 

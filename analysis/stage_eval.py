@@ -7,11 +7,13 @@ each view, the stage timeline accuracy after consensus and the stability filter,
 each true transition (signed, frame sets from the true change to the transition's dated onset; a
 transition farther than ``DETECT_WINDOW`` is no detection, and every transition not matched to a
 true change is extra), also listed by transition, so a part that stays hidden shows as one late
-transition.
+transition. With several models of each mode, :func:`compare_modes` sets the group against the single
+model over the training seeds, with an interval that draws sessions and seeds again.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +22,7 @@ import numpy as np
 from analysis.stage_models import StageModels
 from analysis.stages import infer, prepare_views
 from analysis.sync import match_frame_sets
+from recorder.arrays import check_shape
 from recorder.config import Procedure, StageSettings
 from recorder.session import open_session
 
@@ -56,18 +59,98 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
     return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes, views)
 
 
+def view_confusion(result: SessionEval, n_stages: int) -> np.ndarray:
+    """``(n_stages, n_stages)`` counts of one session's per-view predictions (rows: truth, columns:
+    predicted; stage ``s`` at index ``s - 1``), every view's every frame set with an image."""
+    pred = np.ma.asarray(result.per_view)
+    truth = np.broadcast_to(result.truth, pred.shape)
+    seen = ~np.ma.getmaskarray(pred)
+    conf = np.zeros((n_stages, n_stages), np.int64)
+    np.add.at(conf, (truth[seen] - 1, np.ma.getdata(pred)[seen] - 1), 1)
+    return conf
+
+
+def recall_and_adjacent(confusion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Macro recall (the mean over the stages that occur) and adjacent-stage confusion (the share of
+    all predictions that name a neighbouring stage of the truth) of ``(..., n, n)`` confusions; each ``(...)``."""
+    confusion = np.asarray(confusion)
+    check_shape("confusion", confusion, (*[None] * (confusion.ndim - 2), "n", "n"))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        recall = np.nanmean(np.diagonal(confusion, axis1=-2, axis2=-1) / confusion.sum(axis=-1), axis=-1)
+    adjacent = (np.diagonal(confusion, 1, -2, -1).sum(axis=-1) + np.diagonal(confusion, -1, -2, -1).sum(axis=-1)) / confusion.sum(axis=(-2, -1))
+    return recall, adjacent
+
+
+@dataclass(frozen=True)
+class ModeComparison:
+    """Group models against single models on the same held-out sessions, each model's per-view
+    figures pooled over the sessions (:func:`compare_modes`)."""
+
+    group_recall: np.ndarray  # (G,) macro recall of each group model
+    single_recall: np.ndarray  # (M,)
+    group_adjacent: np.ndarray  # (G,) adjacent-stage confusion
+    single_adjacent: np.ndarray  # (M,)
+    recall_interval: tuple[float, float]  # 95% interval of the group's mean recall minus the single models'
+    adjacent_interval: tuple[float, float]  # the same for adjacent-stage confusion
+    sessions: int
+    draws: int
+
+
+def compare_modes(group: Sequence[np.ndarray], single: Sequence[np.ndarray], draws: int = 4000, seed: int = 0) -> ModeComparison:
+    """Group against single: each model's figures, and the 95% interval of the difference of the means.
+
+    ``group`` and ``single`` hold one ``(S, n, n)`` array per model (trained with different seeds,
+    say): :func:`view_confusion` of each of the same ``S`` sessions. Each of ``draws`` draws takes
+    ``S`` sessions and, for each mode, as many models as it has, all with replacement, and takes the
+    difference of the modes' mean figures; the interval is the middle 95% of them. So it shows the
+    spread of training seeds as well as of sessions (with one model per mode, only of sessions).
+    """
+    if not group or not single:
+        raise ValueError(f"need at least one model of each mode, got {len(group)} group and {len(single)} single")
+    first = check_shape("confusion", np.asarray(group[0]), ("S", "n", "n"))
+    S = first.shape[0]
+    if S < 1:
+        raise ValueError(f"confusion: expected shape (S, n, n) with S >= 1, got {first.shape}")
+    arrays = [check_shape("confusion", np.asarray(c), first.shape) for c in (*group, *single)]
+    g, m = np.stack(arrays[: len(group)]), np.stack(arrays[len(group) :])  # (G, S, n, n), (M, S, n, n)
+    rng = np.random.default_rng(seed)
+    counts = np.zeros((draws, S), np.int64)  # how often each draw takes each session
+    np.add.at(counts, (np.arange(draws)[:, None], rng.integers(0, S, (draws, S))), 1)
+    drawn_g = recall_and_adjacent(np.einsum("ds,gsij->dgij", counts, g))  # each (draws, G)
+    drawn_m = recall_and_adjacent(np.einsum("ds,msij->dmij", counts, m))
+    pick_g = rng.integers(0, len(group), (draws, len(group)))
+    pick_m = rng.integers(0, len(single), (draws, len(single)))
+    diff = [np.take_along_axis(a, pick_g, 1).mean(1) - np.take_along_axis(b, pick_m, 1).mean(1) for a, b in zip(drawn_g, drawn_m, strict=True)]
+    whole_g, whole_m = recall_and_adjacent(g.sum(axis=1)), recall_and_adjacent(m.sum(axis=1))
+    interval = [(float(np.quantile(d, 0.025)), float(np.quantile(d, 0.975))) for d in diff]
+    return ModeComparison(whole_g[0], whole_m[0], whole_g[1], whole_m[1], interval[0], interval[1], S, draws)
+
+
+def comparison_lines(c: ModeComparison) -> list[str]:
+    """The lines ``asmcheck eval stages`` prints for :func:`compare_modes`."""
+    G, M = len(c.group_recall), len(c.single_recall)
+    lines = [f"group against single ({G} group and {M} single models, per view, each pooled over {c.sessions} sessions):"]
+    for name, gv, mv, (lo, hi), better in (
+        ("macro recall", c.group_recall, c.single_recall, c.recall_interval, np.greater_equal),
+        ("adjacent-stage confusion", c.group_adjacent, c.single_adjacent, c.adjacent_interval, np.less_equal),
+    ):
+        won = int(better(gv[:, None], mv[None, :]).sum())
+        lines.append(
+            f"  {name}: group mean {gv.mean():.4f} ({gv.min():.4f}-{gv.max():.4f}), single mean {mv.mean():.4f} ({mv.min():.4f}-{mv.max():.4f}); "
+            f"group at least as good in {won} of {G * M} pairs; group - single {gv.mean() - mv.mean():+.4f}, "
+            f"95% interval {lo:+.4f} to {hi:+.4f} (sessions and models drawn again, {c.draws} draws)"
+        )
+    return lines
+
+
 def summarise(results: list[SessionEval], n_stages: int) -> dict:
     """Precision, recall, confusion, accuracy per view, timeline accuracy, transition delays (all, and
     by transition ``"k->k+1"``) over sessions."""
-    truth = np.concatenate([np.repeat(r.truth[None], r.per_view.shape[0], axis=0).ravel() for r in results])
-    pred = np.ma.concatenate([np.ma.asarray(r.per_view).ravel() for r in results])
-    seen = ~np.ma.getmaskarray(pred)
-    conf = np.zeros((n_stages, n_stages), int)
-    np.add.at(conf, (truth[seen] - 1, np.ma.getdata(pred)[seen] - 1), 1)
+    conf = sum(view_confusion(r, n_stages) for r in results)
     with np.errstate(invalid="ignore", divide="ignore"):
         recall = np.diag(conf) / conf.sum(axis=1)
         precision = np.diag(conf) / conf.sum(axis=0)
-    adjacent = sum(conf[i, j] for i in range(n_stages) for j in range(n_stages) if abs(i - j) == 1) / conf.sum()
+    adjacent = recall_and_adjacent(conf)[1]
     active_ok = np.concatenate([r.active == r.truth for r in results])
     right: dict[str, list[np.ndarray]] = {}
     delays, by_transition, missed, false = [], {}, 0, 0

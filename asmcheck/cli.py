@@ -857,13 +857,22 @@ def eval_stages(
     procedure: ProcedureOpt = None,
     settings: SetOpt = None,
 ) -> None:
-    """Per-stage precision and recall, confusion, timeline accuracy and transition delays on held-out sessions."""
-    from analysis.stage_eval import eval_lines, evaluate_session, summarise
+    """Per-stage precision and recall, confusion, timeline accuracy and transition delays on held-out sessions.
+
+    Given group and single models together (several of each: trained with different seeds), it ends
+    with the two modes set against each other: each model's macro recall and adjacent-stage
+    confusion, how many (group, single) pairs the group wins, and a 95% interval of the difference
+    of the modes' means that draws sessions and models again.
+    """
+    import numpy as np
+
+    from analysis.stage_eval import compare_modes, comparison_lines, eval_lines, evaluate_session, summarise, view_confusion
     from analysis.stage_models import StageModels
     from recorder.config import load_procedure
 
     proc = load_procedure(procedure, settings or ())
     held_out = [*sessions, *(more or [])]
+    confusions: dict[str, list[np.ndarray]] = {"group": [], "single": []}  # per model: (sessions, n, n)
     for folder in models:
         sm = StageModels(folder)
         results = []
@@ -873,6 +882,10 @@ def eval_stages(
                 results.append(evaluate_session(sm, s, proc, proc.settings.stages))
                 bar.advance(task)
         for line in eval_lines(f"{folder} ({sm.mode})", summarise(results, len(proc.stages))):
+            typer.echo(line)
+        confusions[sm.mode].append(np.stack([view_confusion(r, len(proc.stages)) for r in results]))
+    if confusions["group"] and confusions["single"]:
+        for line in comparison_lines(compare_modes(confusions["group"], confusions["single"])):
             typer.echo(line)
 
 

@@ -463,3 +463,34 @@ def test_summary_per_view_and_by_transition() -> None:
     lines = eval_lines("m", s)
     assert "  accuracy per view  kinect 1.000, left 0.933, right 0.333" in lines
     assert any(line.endswith("1->2: +2 +2; 2->3: - -") for line in lines)
+
+
+def test_modes_compared_over_models_and_sessions() -> None:
+    from analysis.stage_eval import SessionEval, compare_modes, comparison_lines, recall_and_adjacent, view_confusion
+
+    truth = np.array([1] * 4 + [2] * 4 + [3] * 2)
+    per_view = np.ma.array(np.stack([truth, np.where(np.arange(10) == 4, 1, truth)]), mask=np.zeros((2, 10), bool))
+    per_view[1, 9] = np.ma.masked  # no image
+    conf = view_confusion(SessionEval(truth, per_view, truth, [], [], ["a", "b"]), 3)
+    np.testing.assert_array_equal(conf, [[8, 0, 0], [1, 7, 0], [0, 0, 3]])
+    recall, adjacent = recall_and_adjacent(conf)
+    assert recall == pytest.approx((1 + 7 / 8 + 1) / 3) and adjacent == pytest.approx(1 / 19)
+    np.testing.assert_allclose(recall_and_adjacent(np.stack([conf, np.diag([2, 0, 2])]))[0], [recall, 1.0])  # a stage that never occurs is left out
+
+    def model(errors: list[int]) -> np.ndarray:  # (sessions, 3, 3): 100 frames per stage, ``errors`` of stage 2 read as 1
+        return np.stack([[[100, 0, 0], [e, 100 - e, 0], [0, 0, 100]] for e in errors])
+
+    better = compare_modes([model([1, 2, 1, 2]), model([2, 1, 2, 1])], [model([10, 12, 11, 9])], draws=500)
+    assert better.sessions == 4 and better.draws == 500 and better.group_recall.shape == (2,) and better.single_recall.shape == (1,)
+    assert 0 < better.recall_interval[0] < better.recall_interval[1] and better.adjacent_interval[1] < 0
+    lines = comparison_lines(better)
+    assert lines[0] == "group against single (2 group and 1 single models, per view, each pooled over 4 sessions):"
+    assert "group at least as good in 2 of 2 pairs" in lines[1] and "group at least as good in 2 of 2 pairs" in lines[2]
+    # one single model as good as the group's best, one far worse: the mean favours the group, the pairs and the interval say how much
+    mixed = compare_modes([model([3, 3, 3, 3])], [model([3, 3, 3, 3]), model([20, 20, 20, 20])], draws=500)
+    assert "group at least as good in 2 of 2 pairs" in comparison_lines(mixed)[1]
+    assert mixed.recall_interval[0] == pytest.approx(0.0) and mixed.recall_interval[1] > 0  # drawing the good single model twice ties
+    with pytest.raises(ValueError, match="at least one model of each mode"):
+        compare_modes([model([1])], [])
+    with pytest.raises(ValueError, match=re.escape("confusion: expected shape (4, 3, 3), got (3, 3, 3)")):
+        compare_modes([model([1, 2, 1, 2])], [model([1, 2, 1])])

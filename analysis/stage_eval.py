@@ -70,6 +70,11 @@ def view_confusion(result: SessionEval, n_stages: int) -> np.ndarray:
     return conf
 
 
+def view_confusions(results: Sequence[SessionEval], n_stages: int) -> np.ndarray:
+    """``(S, n_stages, n_stages)``: :func:`view_confusion` of each of ``S >= 1`` sessions."""
+    return np.stack([view_confusion(r, n_stages) for r in results])
+
+
 def recall_and_adjacent(confusion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Macro recall (the mean over the stages that occur) and adjacent-stage confusion (the share of
     all predictions that name a neighbouring stage of the truth) of ``(..., n, n)`` confusions; each ``(...)``."""
@@ -100,7 +105,7 @@ def compare_modes(group: Sequence[np.ndarray], single: Sequence[np.ndarray], dra
     """Group against single: each model's figures, and the 95% interval of the difference of the means.
 
     ``group`` and ``single`` hold one ``(S, n, n)`` array per model (trained with different seeds,
-    say): :func:`view_confusion` of each of the same ``S`` sessions. Each of ``draws`` draws takes
+    say): :func:`view_confusions` of the same ``S`` sessions. Each of ``draws`` draws takes
     ``S`` sessions and, for each mode, as many models as it has, all with replacement, and takes the
     difference of the modes' mean figures; the interval is the middle 95% of them. So it shows the
     spread of training seeds as well as of sessions (with one model per mode, only of sessions).
@@ -146,7 +151,7 @@ def comparison_lines(c: ModeComparison) -> list[str]:
 def summarise(results: list[SessionEval], n_stages: int) -> dict:
     """Precision, recall, confusion, accuracy per view, timeline accuracy, transition delays (all, and
     by transition ``"k->k+1"``) over sessions."""
-    conf = sum(view_confusion(r, n_stages) for r in results)
+    conf = view_confusions(results, n_stages).sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         recall = np.diag(conf) / conf.sum(axis=1)
         precision = np.diag(conf) / conf.sum(axis=0)

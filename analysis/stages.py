@@ -259,8 +259,8 @@ def redate_onsets(timeline: StageTimeline, evidence: Evidence) -> StageTimeline:
     transitions, w0 = [], 0
     for tr in timeline.transitions:
         c, a, b = tr["confirmed_index"], tr["from"], tr["to"]
-        old, new = (np.asarray(x, float) for x in evidence(a, b, w0, c + 1))
-        old, new = check_shape("old", old, ("V", c + 1 - w0)).sum(axis=0), check_shape("new", new, (old.shape[0], c + 1 - w0)).sum(axis=0)
+        for_a, for_b = (check_shape(name, np.asarray(x, float), ("V", c + 1 - w0)) for name, x in zip(("old", "new"), evidence(a, b, w0, c + 1), strict=True))
+        old, new = check_shape("old", for_a, for_b.shape).sum(axis=0), for_b.sum(axis=0)  # (c + 1 - w0,): all views' weight
         score = np.concatenate([[0], np.cumsum(old)[:-1]]) + np.cumsum(new[::-1])[::-1]  # onset at w0 .. c: weight for a before it, for b from it on
         best = np.flatnonzero(np.isclose(score, score.max(), rtol=0, atol=1e-9))
         block = np.split(best, np.flatnonzero(np.diff(best) > 1) + 1)[-1]  # the latest run of equal maxima

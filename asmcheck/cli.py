@@ -864,15 +864,13 @@ def eval_stages(
     confusion, how many (group, single) pairs the group wins, and a 95% interval of the difference
     of the modes' means that draws sessions and models again.
     """
-    import numpy as np
-
-    from analysis.stage_eval import compare_modes, comparison_lines, eval_lines, evaluate_session, summarise, view_confusion
+    from analysis.stage_eval import compare_modes, comparison_lines, eval_lines, evaluate_session, summarise, view_confusions
     from analysis.stage_models import StageModels
     from recorder.config import load_procedure
 
     proc = load_procedure(procedure, settings or ())
     held_out = [*sessions, *(more or [])]
-    confusions: dict[str, list[np.ndarray]] = {"group": [], "single": []}  # per model: (sessions, n, n)
+    confusions: dict[str, list] = {"group": [], "single": []}  # per model: (sessions, n, n) arrays
     for folder in models:
         sm = StageModels(folder)
         results = []
@@ -883,7 +881,7 @@ def eval_stages(
                 bar.advance(task)
         for line in eval_lines(f"{folder} ({sm.mode})", summarise(results, len(proc.stages))):
             typer.echo(line)
-        confusions[sm.mode].append(np.stack([view_confusion(r, len(proc.stages)) for r in results]))
+        confusions[sm.mode].append(view_confusions(results, len(proc.stages)))
     if confusions["group"] and confusions["single"]:
         for line in comparison_lines(compare_modes(confusions["group"], confusions["single"])):
             typer.echo(line)

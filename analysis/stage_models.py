@@ -125,8 +125,27 @@ def read_stage_labels(path: Path, n_stages: int) -> np.ndarray:
     return out
 
 
-def session_samples(session_path: Path, stride: int, n_stages: int) -> list[Sample]:
-    """Labelled frames of a session: every ``stride``-th frame of every colour stream.
+SAMPLING = ("dense", "even")  # short stages' frames: taken more densely (the default), or every stride-th like the others
+
+
+def stage_strides(stages: np.ndarray, stride: int) -> dict[int, int]:
+    """Per-stage frame step of one view's labels ``(N,)`` (0: unlabelled): ``stride`` for a stage of
+    the median length, proportionally less (at least 1) for a shorter one.
+
+    A stage that lasts a third of the median (the last one, in simulated sessions) is then sampled at
+    every frame instead of every ``stride``-th, so it gives about as many distinct images as the
+    others, where oversampling alone would repeat a third as many.
+    """
+    ids, counts = np.unique(stages[stages > 0], return_counts=True)
+    if not len(ids):
+        return {}
+    ref = float(np.median(counts))
+    return {int(s): int(np.clip(round(stride * n / ref), 1, stride)) for s, n in zip(ids, counts, strict=True)}
+
+
+def session_samples(session_path: Path, stride: int, n_stages: int, sampling: str = "dense") -> list[Sample]:
+    """Labelled frames of a session: every ``stride``-th frame of every colour stream, and with
+    ``sampling="dense"`` shorter stages more densely (:func:`stage_strides`).
 
     Labels come from ``SESSION/stage_labels.csv`` where an engineer wrote one (frames outside every
     range are left out), else from the simulator's truth (``ground_truth/<view>.stage.npy``).
@@ -153,10 +172,17 @@ def session_samples(session_path: Path, stride: int, n_stages: int) -> list[Samp
             stages = np.load(path)
         box_path = session_path / "ground_truth" / f"{name}.bbox.npy"
         boxes = np.load(box_path) if box_path.is_file() else None
-        for i in range(0, min(len(stages), n), stride):
-            if stages[i] > 0:
-                box = None if boxes is None or not np.all(np.isfinite(boxes[i])) else tuple(float(v) for v in boxes[i])
-                out.append(Sample(str(session_path), name, int(i), int(stages[i]), box))
+        stages = np.asarray(stages[:n])
+        if sampling == "dense":
+            steps = stage_strides(stages, stride)
+            frames = np.sort(np.concatenate([np.flatnonzero(stages == s)[::step] for s, step in steps.items()] or [np.zeros(0, int)]))
+        elif sampling == "even":
+            frames = np.flatnonzero(stages[::stride] > 0) * stride
+        else:
+            raise ValueError(f"sampling must be one of {SAMPLING}, got {sampling!r}")
+        for i in frames:
+            box = None if boxes is None or not np.all(np.isfinite(boxes[i])) else tuple(float(v) for v in boxes[i])
+            out.append(Sample(str(session_path), name, int(i), int(stages[i]), box))
     return out
 
 
@@ -347,6 +373,7 @@ def train_stage_models(
     base_model: Path | None = None,
     seed: int = 0,
     cell_images: str | None = None,
+    sampling: str = "dense",
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
@@ -362,7 +389,9 @@ def train_stage_models(
     deterministic for one seed; the spread between seeds is a measure of what a comparison can tell).
     ``cell_images`` (group) chooses what a cell learns from (:func:`cell_items`): ``neighbours``, only
     its stages' images (the thesis), or ``all`` (the default), also the other stages' as before or
-    after it. ``epochs`` defaults to :data:`DEFAULT_EPOCHS` of the mode: a group's cells with all
+    after it. ``sampling`` ``dense`` (the default) takes a stage shorter than the median stage more
+    often than every ``stride``-th frame (:func:`stage_strides`), ``even`` every ``stride``-th frame of
+    all. ``epochs`` defaults to :data:`DEFAULT_EPOCHS` of the mode: a group's cells with all
     images see 1.4 times the images per epoch, and 8 epochs keep the group within the 20-minute
     budget on a 2-core CPU (README, assembly stages).
     """
@@ -370,6 +399,8 @@ def train_stage_models(
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
     if task not in TASKS:
         raise AsmcheckError(None, f"--task {task!r}: expected one of {', '.join(TASKS)}")
+    if sampling not in SAMPLING:
+        raise AsmcheckError(None, f"--sampling {sampling!r}: expected one of {', '.join(SAMPLING)}")
     if imgsz < 64:
         raise AsmcheckError(None, f"--imgsz {imgsz}: at least 64 (ultralytics' BatchNorm needs it for small final batches)")
     if len(sessions) <= val_sessions:
@@ -385,8 +416,8 @@ def train_stage_models(
     n_stages = len(procedure.stages)
     given = None if base_model is None else _load_base(Path(base_model), task, imgsz, margin_m, height_m, n_stages)
     plan = cells(n_stages, mode)
-    train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride, n_stages)]
-    val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride, n_stages)]
+    train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride, n_stages, sampling)]
+    val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride, n_stages, sampling)]
     if task == "detect" and not any(s.box is not None for s in train_s):
         raise AsmcheckError(None, "--task detect needs workpiece boxes, which only simulated sessions have; use --task classify")
     out.mkdir(parents=True, exist_ok=True)
@@ -402,6 +433,7 @@ def train_stage_models(
         "sessions": [str(s) for s in sessions],
         "seed": seed,
         "cell_images": cell_images,
+        "sampling": {"stride": stride, "short_stages": sampling},
     }
     with tempfile.TemporaryDirectory(prefix="asmcheck-stages-") as tmp:
         tmp = Path(tmp)

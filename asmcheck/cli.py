@@ -782,7 +782,14 @@ def train_stages(
         ),
     ] = None,
     imgsz: Annotated[int, typer.Option(help="Square input size of the fixture crops, px.")] = 128,
-    stride: Annotated[int, typer.Option(help="Use every n-th frame of each view.")] = 3,
+    stride: Annotated[int, typer.Option(help="Use every n-th frame of each view (see --sampling for stages shorter than the others).")] = 3,
+    sampling: Annotated[
+        str,
+        typer.Option(
+            help="dense (default): a stage shorter than the median stage is sampled proportionally more often (the last stage, a third as "
+            "long, at every frame), so it gives as many distinct images; even: every --stride-th frame of every stage.",
+        ),
+    ] = "dense",
     val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
     weights: Annotated[
         Path | None, typer.Option(help="Start from these ultralytics weights instead of the untrained packaged yaml.", show_default=False)
@@ -838,6 +845,7 @@ def train_stages(
             base_model=base_model,
             seed=seed,
             cell_images=cell_images,
+            sampling=sampling,
         )
     for cell, info in manifest["cells"].items():
         metric = f"val top-1 {info['val_top1']:.3f}" if "val_top1" in info else f"val mAP50 {info['val_map50']:.3f}"

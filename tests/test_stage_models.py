@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import HAVE_HAND_MODEL, REPO
 
-from analysis.stage_models import LABELS_FILE, StageModels, cell_items, cells, crop, fixture_roi, session_samples, train_stage_models
+from analysis.stage_models import LABELS_FILE, StageModels, cell_items, cells, crop, fixture_roi, session_samples, stage_strides, train_stage_models
 from recorder.config import load_procedure
 from recorder.errors import AsmcheckError
 from recorder.rig import default_rig, project
@@ -47,6 +47,27 @@ def test_cell_items_label_the_other_stages_as_before_or_after() -> None:
         cell_items(items, [2, 3, 4], "far")
 
 
+def test_short_stages_are_sampled_more_densely() -> None:
+    labels = np.repeat([0, 1, 2, 3, 4, 5, 6], [5, 36, 48, 48, 45, 60, 15])  # 0: unlabelled; the median stage lasts 48 frames
+    assert stage_strides(labels, 3) == {1: 2, 2: 3, 3: 3, 4: 3, 5: 3, 6: 1}  # round(3 * 36 / 48) = 2, the last stage every frame
+    assert stage_strides(labels, 1) == {s: 1 for s in range(1, 7)}
+    assert stage_strides(np.zeros(10, int), 3) == {}
+
+
+def test_dense_and_even_sampling_of_a_session(tiny_sessions) -> None:
+    even = session_samples(tiny_sessions[0], 3, 6, "even")
+    dense = session_samples(tiny_sessions[0], 3, 6)
+    truth = np.load(tiny_sessions[0] / "ground_truth" / "kinect.stage.npy")
+    assert [s.frame for s in even if s.view == "kinect"] == [i for i in range(0, len(truth), 3) if truth[i] > 0]
+    steps = stage_strides(truth, 3)
+    for stage, step in steps.items():
+        frames = [s.frame for s in dense if s.view == "kinect" and s.stage == stage]
+        assert frames == list(np.flatnonzero(truth == stage)[::step])
+    assert min(steps.values()) < 3 and len(dense) > len(even)  # the tiny session's shortest stage is taken more often
+    with pytest.raises(ValueError, match="sampling must be one of"):
+        session_samples(tiny_sessions[0], 3, 6, "sparse")
+
+
 def test_fixture_roi_contains_the_fixture() -> None:
     proc = load_procedure()
     for cam in default_rig():
@@ -76,6 +97,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     from analysis.stage_models import ultralytics_config_dir
 
     assert os.environ["YOLO_CONFIG_DIR"] == str(ultralytics_config_dir()) and ultralytics_config_dir().is_dir()  # not in the removed temp dir
+    assert manifest["sampling"] == {"stride": 2, "short_stages": "dense"}
     assert manifest["cell_images"] == "all" and manifest["cells"]["3"]["other_stage_images"] > 0 and manifest["cells"]["2"]["other_stage_images"] > 0
     assert manifest["base_model"]["classes"] == [1, 2, 3, 4, 5, 6]  # the single model every cell started from
     models = StageModels(tmp_path / "group")

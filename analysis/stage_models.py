@@ -125,7 +125,7 @@ def read_stage_labels(path: Path, n_stages: int) -> np.ndarray:
     return out
 
 
-SAMPLING = ("dense", "even")  # short stages' frames: taken more densely (the default), or every stride-th like the others
+SAMPLING = ("even", "dense")  # every stride-th frame of every stage (the default), or short stages' frames more densely
 
 
 def stage_strides(stages: np.ndarray, stride: int) -> dict[int, int]:
@@ -143,7 +143,7 @@ def stage_strides(stages: np.ndarray, stride: int) -> dict[int, int]:
     return {int(s): int(np.clip(round(stride * n / ref), 1, stride)) for s, n in zip(ids, counts, strict=True)}
 
 
-def session_samples(session_path: Path, stride: int, n_stages: int, sampling: str = "dense") -> list[Sample]:
+def session_samples(session_path: Path, stride: int, n_stages: int, sampling: str = "even") -> list[Sample]:
     """Labelled frames of a session: every ``stride``-th frame of every colour stream, and with
     ``sampling="dense"`` shorter stages more densely (:func:`stage_strides`).
 
@@ -373,7 +373,7 @@ def train_stage_models(
     base_model: Path | None = None,
     seed: int = 0,
     cell_images: str | None = None,
-    sampling: str = "dense",
+    sampling: str = "even",
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
@@ -389,11 +389,12 @@ def train_stage_models(
     deterministic for one seed; the spread between seeds is a measure of what a comparison can tell).
     ``cell_images`` (group) chooses what a cell learns from (:func:`cell_items`): ``neighbours``, only
     its stages' images (the thesis), or ``all`` (the default), also the other stages' as before or
-    after it. ``sampling`` ``dense`` (the default) takes a stage shorter than the median stage more
-    often than every ``stride``-th frame (:func:`stage_strides`), ``even`` every ``stride``-th frame of
-    all. ``epochs`` defaults to :data:`DEFAULT_EPOCHS` of the mode: a group's cells with all
-    images see 1.4 times the images per epoch, and 8 epochs keep the group within the 20-minute
-    budget on a 2-core CPU (README, assembly stages).
+    after it. ``sampling`` ``even`` (the default) takes every ``stride``-th frame of every stage,
+    ``dense`` a stage shorter than the median stage more often (:func:`stage_strides`); by
+    measurement dense helps a single model and not a group (README, assembly stages). ``epochs``
+    defaults to :data:`DEFAULT_EPOCHS` of the mode: a group's cells with all images see 1.4 times
+    the images per epoch, and 8 epochs keep the group within the 20-minute budget on a 2-core CPU
+    (README, assembly stages).
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")

@@ -786,10 +786,11 @@ def train_stages(
     sampling: Annotated[
         str,
         typer.Option(
-            help="dense (default): a stage shorter than the median stage is sampled proportionally more often (the last stage, a third as "
-            "long, at every frame), so it gives as many distinct images; even: every --stride-th frame of every stage.",
+            help="even (default): every --stride-th frame of every stage; dense: a stage shorter than the median stage proportionally more "
+            "often (the last stage, a third as long, at every frame), so it gives about as many distinct images (better for single, "
+            "not for group: README).",
         ),
-    ] = "dense",
+    ] = "even",
     val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
     weights: Annotated[
         Path | None, typer.Option(help="Start from these ultralytics weights instead of the untrained packaged yaml.", show_default=False)

@@ -55,8 +55,8 @@ def test_short_stages_are_sampled_more_densely() -> None:
 
 
 def test_dense_and_even_sampling_of_a_session(tiny_sessions) -> None:
-    even = session_samples(tiny_sessions[0], 3, 6, "even")
-    dense = session_samples(tiny_sessions[0], 3, 6)
+    even = session_samples(tiny_sessions[0], 3, 6)
+    dense = session_samples(tiny_sessions[0], 3, 6, "dense")
     truth = np.load(tiny_sessions[0] / "ground_truth" / "kinect.stage.npy")
     assert [s.frame for s in even if s.view == "kinect"] == [i for i in range(0, len(truth), 3) if truth[i] > 0]
     steps = stage_strides(truth, 3)
@@ -97,7 +97,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     from analysis.stage_models import ultralytics_config_dir
 
     assert os.environ["YOLO_CONFIG_DIR"] == str(ultralytics_config_dir()) and ultralytics_config_dir().is_dir()  # not in the removed temp dir
-    assert manifest["sampling"] == {"stride": 2, "short_stages": "dense"}
+    assert manifest["sampling"] == {"stride": 2, "short_stages": "even"}
     assert manifest["cell_images"] == "all" and manifest["cells"]["3"]["other_stage_images"] > 0 and manifest["cells"]["2"]["other_stage_images"] > 0
     assert manifest["base_model"]["classes"] == [1, 2, 3, 4, 5, 6]  # the single model every cell started from
     models = StageModels(tmp_path / "group")

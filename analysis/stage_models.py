@@ -150,6 +150,8 @@ def session_samples(session_path: Path, stride: int, n_stages: int, sampling: st
     Labels come from ``SESSION/stage_labels.csv`` where an engineer wrote one (frames outside every
     range are left out), else from the simulator's truth (``ground_truth/<view>.stage.npy``).
     """
+    if sampling not in SAMPLING:
+        raise ValueError(f"sampling must be one of {SAMPLING}, got {sampling!r}")
     session_path = Path(session_path)
     session = open_session(session_path)
     csv = session_path / LABELS_FILE
@@ -176,10 +178,8 @@ def session_samples(session_path: Path, stride: int, n_stages: int, sampling: st
         if sampling == "dense":
             steps = stage_strides(stages, stride)
             frames = np.sort(np.concatenate([np.flatnonzero(stages == s)[::step] for s, step in steps.items()] or [np.zeros(0, int)]))
-        elif sampling == "even":
-            frames = np.flatnonzero(stages[::stride] > 0) * stride
         else:
-            raise ValueError(f"sampling must be one of {SAMPLING}, got {sampling!r}")
+            frames = np.flatnonzero(stages[::stride] > 0) * stride
         for i in frames:
             box = None if boxes is None or not np.all(np.isfinite(boxes[i])) else tuple(float(v) for v in boxes[i])
             out.append(Sample(str(session_path), name, int(i), int(stages[i]), box))

@@ -252,10 +252,11 @@ def fusion_lines(result: dict) -> list[str]:
 
 def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1) -> dict:
     """Stage inference speed of each model folder on one session, same run: decoding and cropping
-    the views, then the models with consensus and the stability filter (frame sets per second)."""
+    the views, then the models with consensus and the stability filter (frame sets per second), with
+    and without the test-time flip (``settings.stages.tta``; a group also with each fusion)."""
     import dataclasses
 
-    from analysis.stage_models import StageModels
+    from analysis.stage_models import TTA, StageModels
     from analysis.stages import FUSIONS, infer, prepare_views
     from analysis.sync import match_frame_sets
     from recorder.session import open_session
@@ -272,17 +273,21 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
         t0 = time.perf_counter()
         inputs, have, chosen, views = prepare_views(session, procedure, models, sets, every)
         t1 = time.perf_counter()
+        for cell in models.models:  # the first call of a network is slower: not in the timings
+            models.scores(cell, inputs[0, :8])
         epochs = [c["seconds_per_epoch"] for c in models.manifest["cells"].values()]
         base = models.manifest.get("base_model")
-        for fusion in FUSIONS if models.mode == "group" else ("-",):  # a group both ways: the vote of the neighbours costs more models
+        fusions = FUSIONS if models.mode == "group" else ("-",)  # a group both ways: the vote of the neighbours costs more models
+        for fusion, tta in ((f, a) for f in fusions for a in TTA):
             t2 = time.perf_counter()
-            timeline, cells = infer(models, inputs, have, chosen, T, settings if fusion == "-" else dataclasses.replace(settings, fusion=fusion))
+            timeline, cells = infer(models, inputs, have, chosen, T, dataclasses.replace(settings, tta=tta, **({} if fusion == "-" else {"fusion": fusion})))
             t3 = time.perf_counter()
             rows.append(
                 {
                     "models": str(folder),
                     "mode": models.mode,
                     "fusion": fusion,
+                    "tta": tta,
                     "task": models.task,
                     "prepare_s": t1 - t0,
                     "infer_s": t3 - t2,
@@ -301,7 +306,7 @@ def stages_lines(r: dict) -> list[str]:
     """The stage benchmark as a table and a one-line summary."""
     lines = [
         f"session {r['session']}: {r['frame_sets']} frame sets x {r['views']} views, models on every {r['every']}. frame set",
-        f"  {'models':<28} {'mode':<7} {'fusion':<10} {'task':<9} {'decode+crop s':>13} {'infer s':>8} {'images':>7} "
+        f"  {'models':<28} {'mode':<7} {'fusion':<10} {'tta':<5} {'task':<9} {'decode+crop s':>13} {'infer s':>8} {'crops':>7} "
         f"{'sets/s (infer)':>14} {'sets/s (all)':>12} {'train s/epoch':>16}",
     ]
     for row in r["rows"]:
@@ -310,14 +315,16 @@ def stages_lines(r: dict) -> list[str]:
         if row["base_s_per_epoch"] is not None:
             ep = f"{row['base_s_per_epoch']:.1f} + cells {ep}"
         lines.append(
-            f"  {Path(row['models']).name:<28} {row['mode']:<7} {row['fusion']:<10} {row['task']:<9} "
+            f"  {Path(row['models']).name:<28} {row['mode']:<7} {row['fusion']:<10} {row['tta']:<5} {row['task']:<9} "
             f"{row['prepare_s']:13.1f} {row['infer_s']:8.1f} {row['images']:7d} "
             f"{row['sets_per_s_infer']:14.1f} {row['sets_per_s_total']:12.1f} {ep:>16}"
         )
     name = {"-": "", "active": " (active cell)", "neighbours": " (neighbours' vote)"}
     lines.append(
         "stages: "
-        + ", ".join(f"{Path(row['models']).name} ({row['mode']}{name[row['fusion']]}) {row['sets_per_s_infer']:.0f} frame sets/s" for row in r["rows"])
+        + ", ".join(
+            f"{Path(row['models']).name} ({row['mode']}{name[row['fusion']]}, tta {row['tta']}) {row['sets_per_s_infer']:.0f} frame sets/s" for row in r["rows"]
+        )
         + " (inference)"
     )
     return lines

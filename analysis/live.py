@@ -102,8 +102,8 @@ class LiveAnalysis:
         if not cams:
             return None
         inputs = np.stack([self.models.prepare(images[cam.name], cam, self.procedure) for cam in cams])
-        k, fusion = self.filter.state, self.procedure.settings.stages.fusion
-        probs = {c: self.models.scores(c, inputs)[:, None] for c in window_cells(self.models, k, fusion)}  # (V, 1, n_stages)
+        k, fusion, tta = self.filter.state, self.procedure.settings.stages.fusion, self.procedure.settings.stages.tta
+        probs = {c: self.models.scores(c, inputs, tta)[:, None] for c in window_cells(self.models, k, fusion)}  # (V, 1, n_stages)
         cons = views_consensus(k, probs, np.ones((len(cams), 1), bool), self.procedure.settings.stages.consensus, fusion)
         return None if np.ma.getmaskarray(cons)[0] else int(cons[0])
 

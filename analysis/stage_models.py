@@ -39,6 +39,7 @@ MODES = ("single", "group")
 # (half the area) and random erasing cut away the very part that tells two stages apart (a screw
 # is a few pixels), and RandAugment's colour operations blur the part colours. Kept: flips, mild
 # colour and brightness jitter (lighting varies between stations).
+TTA = ("flip", "none")  # test-time augmentation of :meth:`StageModels.scores`
 AUGMENT = {"scale": 0.0, "erasing": 0.0, "auto_augment": None, "hsv_h": 0.01, "hsv_s": 0.3, "hsv_v": 0.3, "fliplr": 0.5}
 
 
@@ -572,28 +573,40 @@ class StageModels:
             return crop(frame, self.roi(camera, procedure), self.imgsz)
         return letterbox(frame, self.imgsz)
 
-    def scores(self, cell: int, images: np.ndarray) -> np.ndarray:
+    def scores(self, cell: int, images: np.ndarray, tta: str = "none") -> np.ndarray:
         """Run one cell's model on ``(N, S, S, 3)`` BGR uint8 inputs: ``(N, n_stages)`` per-stage
         probabilities (column ``s - 1`` is stage ``s``; 0 for the stages the cell does not know).
 
         Classification: the softmax. Detection: each class's most confident box (one workpiece per
-        view), normalised to sum 1 over the cell's classes.
+        view), normalised to sum 1 over the cell's classes. ``tta`` ``flip``: the mean of the
+        probabilities of the inputs and of their left-right mirror images (a second batch of ``N``:
+        on a CPU one batch of ``2N`` takes longer than two of ``N``; the models were trained with
+        mirrored crops, ``AUGMENT["fliplr"]``); ``none``: the inputs alone.
         """
+        if tta not in TTA:
+            raise ValueError(f"tta: expected one of {', '.join(TTA)}, got {tta!r}")
+        net, classes = self.models[cell]
+        out = self._forward(net, images)
+        if tta == "flip":
+            out = 0.5 * (out + self._forward(net, images[:, :, ::-1]))
+        probs = np.zeros((len(images), self.n_stages))
+        probs[:, np.asarray(classes) - 1] = out
+        return probs
+
+    def _forward(self, net, images: np.ndarray) -> np.ndarray:
+        """``(N, classes)`` probabilities of one network on ``(N, S, S, 3)`` BGR uint8 inputs (:meth:`scores`)."""
         import torch
 
-        net, classes = self.models[cell]
         x = torch.from_numpy(np.ascontiguousarray(images[..., ::-1].transpose(0, 3, 1, 2))).float() / 255.0
         with torch.no_grad():
             out = net(x)[0].numpy()
         if self.task == "detect":
             best = out[:, 4:, :].max(axis=2)  # (N, classes): sigmoid score of each class's best box
             out = best / np.maximum(best.sum(axis=1, keepdims=True), np.finfo(np.float32).tiny)
-        probs = np.zeros((len(images), self.n_stages))
-        probs[:, np.asarray(classes) - 1] = out
-        return probs
+        return out
 
-    def predict(self, cell: int, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, cell: int, images: np.ndarray, tta: str = "none") -> tuple[np.ndarray, np.ndarray]:
         """Run one cell's model on ``(N, S, S, 3)`` BGR uint8 inputs: stage ``(N,)`` and its probability ``(N,)`` (:meth:`scores`)."""
-        probs = self.scores(cell, images)
+        probs = self.scores(cell, images, tta)
         best = probs.argmax(axis=1)
         return best + 1, probs[np.arange(len(best)), best]

@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analysis.context import StepContext
-from analysis.stage_models import StageModels
+from analysis.stage_models import TTA, StageModels
 from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
 from recorder.arrays import check_shape
@@ -304,12 +304,23 @@ class LazyCells:
     """
 
     def __init__(
-        self, models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, rule: str, fusion: str = "active", chunk: int = 64
+        self,
+        models: StageModels,
+        inputs: np.ndarray,
+        have: np.ndarray,
+        chosen: np.ndarray,
+        T: int,
+        rule: str,
+        fusion: str = "active",
+        chunk: int = 64,
+        tta: str = "none",
     ) -> None:
         if fusion not in FUSIONS:
             raise ValueError(f"fusion: expected one of {', '.join(FUSIONS)}, got {fusion!r}")
+        if tta not in TTA:
+            raise ValueError(f"tta: expected one of {', '.join(TTA)}, got {tta!r}")
         self.models, self.inputs, self.have, self.rule, self.chunk = models, inputs, have, rule, chunk
-        self.fusion = fusion
+        self.fusion, self.tta = fusion, tta
         V, J = have.shape
         self.col = nearest_sample(chosen, T) if len(chosen) else np.full(T, -1)  # (T,) chosen column used at t
         self.probs = {k: np.zeros((V, J, models.n_stages)) for k in models.models}
@@ -322,7 +333,7 @@ class LazyCells:
         for v in range(self.have.shape[0]):
             use = cols[self.have[v, cols]]
             if len(use):
-                self.probs[cell][v, use] = self.models.scores(cell, self.inputs[v, use])
+                self.probs[cell][v, use] = self.models.scores(cell, self.inputs[v, use], self.tta)
                 self.evaluated += len(use)
         self.done[cell][cols] = True
 
@@ -377,7 +388,7 @@ class LazyCells:
 def infer(models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, settings) -> tuple[StageTimeline, LazyCells]:
     """The stage timeline: the active cell's model or its neighbours' vote (group) or the single
     model, consensus, stability filter, and (``settings.onset``: ``soft`` or ``fit``) :func:`redate_onsets`."""
-    cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.fusion)
+    cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.fusion, tta=settings.tta)
     if models.mode == "single":
         timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single", settings.tolerance)
     else:

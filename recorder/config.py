@@ -110,6 +110,11 @@ class StageSettings:
         "group: how a view's stage is read at active stage k: neighbours (default, by measurement) asks whether part k+1 is placed of the cells "
         "k and k+1 together and whether part k came out of the cells k-1 and k; active: the active cell alone (thesis)",
     )
+    tta: Literal["flip", "none"] = _setting(
+        "flip",
+        "test-time augmentation: flip (default, by measurement), each view's crop is classified as it is and mirrored left-right and the two "
+        "probabilities are averaged (the models learn from mirrored crops too; twice the inference); none: once, as it is (thesis)",
+    )
     onset: Literal["soft", "fit", "run"] = _setting(
         "soft",
         "offline dating of a confirmed transition: soft (default, by measurement) at the change point of the views' probabilities of the new "

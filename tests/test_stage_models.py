@@ -68,6 +68,38 @@ def test_dense_and_even_sampling_of_a_session(tiny_sessions) -> None:
         session_samples(tiny_sessions[0], 3, 6, "sparse")
 
 
+class LeftOrRight:
+    """A classifier of 3 classes with the interface of ultralytics' ``ClassificationModel`` in eval
+    mode (``net(x)[0]``: ``(N, 3)`` softmax): brighter left half -> class 0, right half -> class 2.
+    A tiny trained yolov8n-cls reads nearly every input alike, so it cannot show the mirror average."""
+
+    def __call__(self, x):
+        import torch
+
+        w = x.shape[-1] // 2
+        d = 20.0 * (x[..., :w].mean(dim=(1, 2, 3)) - x[..., w:].mean(dim=(1, 2, 3)))
+        logits = torch.stack([d, torch.zeros_like(d), -d], dim=1)
+        return logits.softmax(dim=1), logits
+
+
+def test_test_time_flip_averages_each_crop_and_its_mirror_image() -> None:
+    models = StageModels.__new__(StageModels)  # the loaded state of a group with one cell over stages 2-4 (no weights file needed)
+    models.task, models.n_stages, models.models = "classify", 6, {3: (LeftOrRight(), [2, 3, 4])}
+    x = np.zeros((2, 64, 64, 3), np.uint8)
+    x[0, :, :16] = 200  # a bright strip at the left edge
+    x[1, :, 40:] = 90  # a dimmer one at the right
+    plain, mirrored = models.scores(3, x), models.scores(3, x[:, :, ::-1])
+    assert plain[0].argmax() == 1 and mirrored[0].argmax() == 3 and plain[1].argmax() == 3  # stage 2 (class 0) for a bright left, stage 4 for a right
+    flip = models.scores(3, x, "flip")
+    np.testing.assert_allclose(flip, 0.5 * (plain + mirrored), atol=1e-6)
+    np.testing.assert_allclose(models.scores(3, x[:, :, ::-1], "flip"), flip, atol=1e-6)  # a mirrored view reads the same
+    np.testing.assert_allclose(flip.sum(axis=1), 1.0, atol=1e-6)
+    assert np.all(flip[:, [0, 4, 5]] == 0)  # stages the cell does not know
+    stage, conf = models.predict(3, x, "flip")
+    np.testing.assert_array_equal(stage, flip.argmax(axis=1) + 1)
+    np.testing.assert_allclose(conf, flip.max(axis=1))
+
+
 def test_fixture_roi_contains_the_fixture() -> None:
     proc = load_procedure()
     for cam in default_rig():
@@ -103,6 +135,8 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     models = StageModels(tmp_path / "group")
     stage, conf = models.predict(3, np.zeros((4, 64, 64, 3), np.uint8))
     assert stage.shape == (4,) and set(stage) <= {2, 3, 4} and np.all((conf > 0) & (conf <= 1))
+    with pytest.raises(ValueError, match="tta: expected one of flip, none, got 'rotate'"):
+        models.scores(3, np.zeros((1, 64, 64, 3), np.uint8), "rotate")
     # the lazy inference (only the cells around the active stage run, in chunks) reads what the models give on every input
     from analysis.stage_eval import evaluate_session
     from analysis.stages import infer, prepare_views, read_stage, window_cells
@@ -113,10 +147,10 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     names = [n for n, i in session.streams.items() if i.spec.kind == "colour"]
     sets = match_frame_sets({n: session.timestamps(n).host_time_ns for n in names}, {n: session.streams[n].spec.fps for n in names})
     inputs, have, chosen, _ = prepare_views(session, proc, models, sets, 2)
-    for fusion, cells_per_stage in (("active", 1), ("neighbours", 3)):
-        settings = dataclasses.replace(proc.settings.stages, every=2, fusion=fusion)
+    for fusion, tta, cells_per_stage in (("active", "flip", 1), ("neighbours", "none", 3), ("neighbours", "flip", 3)):
+        settings = dataclasses.replace(proc.settings.stages, every=2, fusion=fusion, tta=tta)
         timeline, cells = infer(models, inputs, have, chosen, len(sets), settings)
-        direct = {c: np.stack([models.scores(c, x) for x in inputs]) for c in models.models}  # (V, J, n_stages) on every input
+        direct = {c: np.stack([models.scores(c, x, tta) for x in inputs]) for c in models.models}  # (V, J, n_stages) on every input
         at = [(int(k), cells.col[t]) for t, k in enumerate(timeline.used)]
         want = np.stack([read_stage(k, {c: direct[c][:, j] for c in window_cells(models, k, fusion)}, fusion)[0] for k, j in at], 1)
         np.testing.assert_array_equal(np.ma.getdata(cells.views_over(timeline.used)[0]), want)
@@ -127,7 +161,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
 
         live = LiveAnalysis(session.rig(), proc, stage_models=tmp_path / "group")
         frames = {n: list(session.frames(n, 0, int(sets.frame_index[n].data[0]) + 1))[-1] for n in names}  # frame set 0
-        assert cells.fusion == proc.settings.stages.fusion and cells.rule == proc.settings.stages.consensus
+        assert (cells.fusion, cells.rule, cells.tta) == (proc.settings.stages.fusion, proc.settings.stages.consensus, proc.settings.stages.tta)
         assert live.stage_consensus(frames) == cells.consensus_at(1, 0)
         live.close()
     with pytest.raises(AsmcheckError, match="already exists and is not empty"):

@@ -346,12 +346,15 @@ def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
 
 class _TableModels:
     """Stands in for :class:`StageModels` in :class:`analysis.stages.LazyCells`: ``scores`` looks the
-    per-stage probabilities up in a table; an input image is its ``(view, frame set)`` index."""
+    per-stage probabilities up in a table; an input image is its ``(view, frame set)`` index, so it
+    has no mirror image (``settings.stages.tta = "none"``)."""
 
     def __init__(self, mode: str, table: dict[int, np.ndarray]) -> None:
         self.mode, self.n_stages, self.table, self.models = mode, table[min(table)].shape[-1], table, dict.fromkeys(table)
 
-    def scores(self, cell: int, images: np.ndarray) -> np.ndarray:
+    def scores(self, cell: int, images: np.ndarray, tta: str) -> np.ndarray:
+        if tta != "none":
+            raise ValueError(f"tta: a table has no mirror images, got {tta!r}")
         return self.table[cell][images[:, 0], images[:, 1]]
 
 
@@ -370,7 +373,7 @@ def test_soft_onsets_weigh_the_views_probabilities() -> None:
     index = np.stack(np.broadcast_arrays(np.arange(3)[:, None], np.arange(T)[None, :]), axis=-1)  # (V, T, 2)
     onsets = {}
     for onset in ("soft", "fit", "run"):
-        settings = dataclasses.replace(StageSettings(), onset=onset, tolerance=0)
+        settings = dataclasses.replace(StageSettings(), onset=onset, tolerance=0, tta="none")
         tl, _ = infer(_TableModels("single", {0: p}), index, np.ones((3, T), bool), np.arange(T), T, settings)
         assert [(t["from"], t["to"], t["confirmed_index"]) for t in tl.transitions] == [(1, 2, 29)]
         onsets[onset] = tl.transitions[0]["set_index"]

@@ -274,7 +274,7 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
         inputs, have, chosen, views = prepare_views(session, procedure, models, sets, every)
         t1 = time.perf_counter()
         for cell in models.models:  # the first call of a network is slower: not in the timings
-            models.scores(cell, inputs[0, :8])
+            models.scores(cell, inputs[0, :8], "none")
         epochs = [c["seconds_per_epoch"] for c in models.manifest["cells"].values()]
         base = models.manifest.get("base_model")
         fusions = FUSIONS if models.mode == "group" else ("-",)  # a group both ways: the vote of the neighbours costs more models
@@ -291,7 +291,7 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
                     "task": models.task,
                     "prepare_s": t1 - t0,
                     "infer_s": t3 - t2,
-                    "images": cells.evaluated,
+                    "crops": cells.evaluated,
                     "sets_per_s_infer": T / (t3 - t2),
                     "sets_per_s_total": T / (t1 - t0 + t3 - t2),
                     "train_s_per_epoch": (min(epochs), max(epochs)),
@@ -316,7 +316,7 @@ def stages_lines(r: dict) -> list[str]:
             ep = f"{row['base_s_per_epoch']:.1f} + cells {ep}"
         lines.append(
             f"  {Path(row['models']).name:<28} {row['mode']:<7} {row['fusion']:<10} {row['tta']:<5} {row['task']:<9} "
-            f"{row['prepare_s']:13.1f} {row['infer_s']:8.1f} {row['images']:7d} "
+            f"{row['prepare_s']:13.1f} {row['infer_s']:8.1f} {row['crops']:7d} "
             f"{row['sets_per_s_infer']:14.1f} {row['sets_per_s_total']:12.1f} {ep:>16}"
         )
     name = {"-": "", "active": " (active cell)", "neighbours": " (neighbours' vote)"}

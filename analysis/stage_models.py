@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -30,6 +31,9 @@ from recorder.config import Procedure
 from recorder.errors import AsmcheckError
 from recorder.rig import Camera, project
 from recorder.session import open_session
+
+if TYPE_CHECKING:
+    import torch
 
 logger = logging.getLogger(__name__)
 
@@ -573,13 +577,13 @@ class StageModels:
             return crop(frame, self.roi(camera, procedure), self.imgsz)
         return letterbox(frame, self.imgsz)
 
-    def scores(self, cell: int, images: np.ndarray, tta: str = "none") -> np.ndarray:
+    def scores(self, cell: int, images: np.ndarray, tta: str) -> np.ndarray:
         """Run one cell's model on ``(N, S, S, 3)`` BGR uint8 inputs: ``(N, n_stages)`` per-stage
         probabilities (column ``s - 1`` is stage ``s``; 0 for the stages the cell does not know).
 
         Classification: the softmax. Detection: each class's most confident box (one workpiece per
-        view), normalised to sum 1 over the cell's classes. ``tta`` ``flip``: the mean of the
-        probabilities of the inputs and of their left-right mirror images (a second batch of ``N``:
+        view), normalised to sum 1 over the cell's classes. ``tta`` (``settings.stages.tta``)
+        ``flip``: the mean of the probabilities of the inputs and of their left-right mirror images (a second batch of ``N``:
         on a CPU one batch of ``2N`` takes longer than two of ``N``; the models were trained with
         mirrored crops, ``AUGMENT["fliplr"]``); ``none``: the inputs alone.
         """
@@ -593,7 +597,7 @@ class StageModels:
         probs[:, np.asarray(classes) - 1] = out
         return probs
 
-    def _forward(self, net, images: np.ndarray) -> np.ndarray:
+    def _forward(self, net: torch.nn.Module, images: np.ndarray) -> np.ndarray:
         """``(N, classes)`` probabilities of one network on ``(N, S, S, 3)`` BGR uint8 inputs (:meth:`scores`)."""
         import torch
 
@@ -605,7 +609,7 @@ class StageModels:
             out = best / np.maximum(best.sum(axis=1, keepdims=True), np.finfo(np.float32).tiny)
         return out
 
-    def predict(self, cell: int, images: np.ndarray, tta: str = "none") -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, cell: int, images: np.ndarray, tta: str) -> tuple[np.ndarray, np.ndarray]:
         """Run one cell's model on ``(N, S, S, 3)`` BGR uint8 inputs: stage ``(N,)`` and its probability ``(N,)`` (:meth:`scores`)."""
         probs = self.scores(cell, images, tta)
         best = probs.argmax(axis=1)

@@ -300,7 +300,8 @@ class LazyCells:
 
     Frame set ``t`` takes the prediction of the nearest chosen frame set (:func:`nearest_sample`).
     ``fusion`` (group only): ``active``, the active cell's own prediction (the thesis), or
-    ``neighbours``, the vote of the cells around it (:func:`neighbour_vote`).
+    ``neighbours``, the vote of the cells around it (:func:`neighbour_vote`). ``tta``: each input
+    read as it is (``none``) or also mirrored (``flip``; :meth:`StageModels.scores`).
     """
 
     def __init__(
@@ -313,7 +314,8 @@ class LazyCells:
         rule: str,
         fusion: str = "active",
         chunk: int = 64,
-        tta: str = "none",
+        *,
+        tta: str,
     ) -> None:
         if fusion not in FUSIONS:
             raise ValueError(f"fusion: expected one of {', '.join(FUSIONS)}, got {fusion!r}")

@@ -112,8 +112,9 @@ class StageSettings:
     )
     tta: Literal["flip", "none"] = _setting(
         "flip",
-        "test-time augmentation: flip (default, by measurement), each view's crop is classified as it is and mirrored left-right and the two "
-        "probabilities are averaged (the models learn from mirrored crops too; twice the inference); none: once, as it is (thesis)",
+        "test-time augmentation: flip (default, by measurement), each view's model input (its fixture crop; detect: the frame) is classified "
+        "as it is and mirrored left-right and the two probabilities are averaged (the models learn from mirrored inputs too; twice the "
+        "inference); none: once, as it is (thesis)",
     )
     onset: Literal["soft", "fit", "run"] = _setting(
         "soft",

@@ -60,7 +60,7 @@ def test_shipped_stage_model_reads_rendered_stages() -> None:
             image, _ = sensor.capture(float(t))
             crops.append(models.prepare(image, cam, sim.procedure))
             truth.append(sim.renderer.render(cam.name, float(t)).stage)
-        stage, _ = models.predict(0, np.stack(crops))
+        stage, _ = models.predict(0, np.stack(crops), sim.procedure.settings.stages.tta)  # as the stages step reads them
         right += int(np.sum(stage == np.array(truth)))
         total += len(truth)
     assert right / total >= 0.75, f"{right}/{total} crops classified right"

@@ -88,7 +88,7 @@ def test_test_time_flip_averages_each_crop_and_its_mirror_image() -> None:
     x = np.zeros((2, 64, 64, 3), np.uint8)
     x[0, :, :16] = 200  # a bright strip at the left edge
     x[1, :, 40:] = 90  # a dimmer one at the right
-    plain, mirrored = models.scores(3, x), models.scores(3, x[:, :, ::-1])
+    plain, mirrored = models.scores(3, x, "none"), models.scores(3, x[:, :, ::-1], "none")
     assert plain[0].argmax() == 1 and mirrored[0].argmax() == 3 and plain[1].argmax() == 3  # stage 2 (class 0) for a bright left, stage 4 for a right
     flip = models.scores(3, x, "flip")
     np.testing.assert_allclose(flip, 0.5 * (plain + mirrored), atol=1e-6)
@@ -133,7 +133,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     assert manifest["cell_images"] == "all" and manifest["cells"]["3"]["other_stage_images"] > 0 and manifest["cells"]["2"]["other_stage_images"] > 0
     assert manifest["base_model"]["classes"] == [1, 2, 3, 4, 5, 6]  # the single model every cell started from
     models = StageModels(tmp_path / "group")
-    stage, conf = models.predict(3, np.zeros((4, 64, 64, 3), np.uint8))
+    stage, conf = models.predict(3, np.zeros((4, 64, 64, 3), np.uint8), "none")
     assert stage.shape == (4,) and set(stage) <= {2, 3, 4} and np.all((conf > 0) & (conf <= 1))
     with pytest.raises(ValueError, match="tta: expected one of flip, none, got 'rotate'"):
         models.scores(3, np.zeros((1, 64, 64, 3), np.uint8), "rotate")
@@ -147,9 +147,18 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     names = [n for n, i in session.streams.items() if i.spec.kind == "colour"]
     sets = match_frame_sets({n: session.timestamps(n).host_time_ns for n in names}, {n: session.streams[n].spec.fps for n in names})
     inputs, have, chosen, _ = prepare_views(session, proc, models, sets, 2)
+    asked: list[str] = []  # the tta each call of the models was given (the tiny models read mirror images nearly alike)
+
+    def spy(on: StageModels) -> None:
+        real = on.scores
+        on.scores = lambda cell, images, tta: (asked.append(tta), real(cell, images, tta))[1]
+
+    spy(models)
     for fusion, tta, cells_per_stage in (("active", "flip", 1), ("neighbours", "none", 3), ("neighbours", "flip", 3)):
         settings = dataclasses.replace(proc.settings.stages, every=2, fusion=fusion, tta=tta)
+        asked.clear()
         timeline, cells = infer(models, inputs, have, chosen, len(sets), settings)
+        assert asked and set(asked) == {tta}
         direct = {c: np.stack([models.scores(c, x, tta) for x in inputs]) for c in models.models}  # (V, J, n_stages) on every input
         at = [(int(k), cells.col[t]) for t, k in enumerate(timeline.used)]
         want = np.stack([read_stage(k, {c: direct[c][:, j] for c in window_cells(models, k, fusion)}, fusion)[0] for k, j in at], 1)
@@ -160,9 +169,12 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         from analysis.live import LiveAnalysis
 
         live = LiveAnalysis(session.rig(), proc, stage_models=tmp_path / "group")
+        spy(live.models)
         frames = {n: list(session.frames(n, 0, int(sets.frame_index[n].data[0]) + 1))[-1] for n in names}  # frame set 0
         assert (cells.fusion, cells.rule, cells.tta) == (proc.settings.stages.fusion, proc.settings.stages.consensus, proc.settings.stages.tta)
+        asked.clear()
         assert live.stage_consensus(frames) == cells.consensus_at(1, 0)
+        assert set(asked) == {proc.settings.stages.tta}
         live.close()
     with pytest.raises(AsmcheckError, match="already exists and is not empty"):
         train_stage_models(tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64)
@@ -446,7 +458,8 @@ def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path)
     frame = next(session.frames("kinect"))
     x = models.prepare(frame, session.rig()["kinect"], proc)
     assert x.shape == (64, 64, 3) and np.array_equal(x, letterbox(frame, 64))
-    stage, conf = models.predict(0, np.stack([x, x]))
+    stage, conf = models.predict(0, np.stack([x, x]), "flip")  # a detector's frame and its mirror image
+    np.testing.assert_allclose(models.scores(0, np.stack([x]), "flip").sum(axis=1), 1.0, atol=1e-6)
     assert stage.shape == (2,) and set(stage) <= {1, 2, 3, 4, 5, 6} and np.all((conf >= 0) & (conf <= 1))
     s = summarise([evaluate_session(models, tiny_sessions[1], proc, proc.settings.stages)], 6)
     assert np.array(s["confusion"]).sum() > 0

@@ -582,10 +582,12 @@ class StageModels:
         probabilities (column ``s - 1`` is stage ``s``; 0 for the stages the cell does not know).
 
         Classification: the softmax. Detection: each class's most confident box (one workpiece per
-        view), normalised to sum 1 over the cell's classes. ``tta`` (``settings.stages.tta``)
-        ``flip``: the mean of the probabilities of the inputs and of their left-right mirror images (a second batch of ``N``:
-        on a CPU one batch of ``2N`` takes longer than two of ``N``; the models were trained with
-        mirrored crops, ``AUGMENT["fliplr"]``); ``none``: the inputs alone.
+        view), normalised to sum 1 over the cell's classes.
+
+        ``tta`` (``settings.stages.tta``): ``flip``, the mean of the probabilities of the inputs and
+        of their left-right mirror images, run as a second batch of ``N`` (on a CPU one batch of
+        ``2N`` takes longer than two of ``N``; the models were trained with mirrored inputs,
+        ``AUGMENT["fliplr"]``); ``none``, the inputs alone.
         """
         if tta not in TTA:
             raise ValueError(f"tta: expected one of {', '.join(TTA)}, got {tta!r}")

@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analysis.context import StepContext
-from analysis.stage_models import TTA, StageModels
+from analysis.stage_models import StageModels
 from analysis.sync import OUTPUT as SYNC_OUTPUT
 from analysis.sync import read_frame_sets
 from recorder.arrays import check_shape
@@ -301,7 +301,7 @@ class LazyCells:
     Frame set ``t`` takes the prediction of the nearest chosen frame set (:func:`nearest_sample`).
     ``fusion`` (group only): ``active``, the active cell's own prediction (the thesis), or
     ``neighbours``, the vote of the cells around it (:func:`neighbour_vote`). ``tta``: each input
-    read as it is (``none``) or also mirrored (``flip``; :meth:`StageModels.scores`).
+    read as it is (``none``) or also mirrored (``flip``; :meth:`StageModels.scores`, which checks it).
     """
 
     def __init__(
@@ -319,8 +319,6 @@ class LazyCells:
     ) -> None:
         if fusion not in FUSIONS:
             raise ValueError(f"fusion: expected one of {', '.join(FUSIONS)}, got {fusion!r}")
-        if tta not in TTA:
-            raise ValueError(f"tta: expected one of {', '.join(TTA)}, got {tta!r}")
         self.models, self.inputs, self.have, self.rule, self.chunk = models, inputs, have, rule, chunk
         self.fusion, self.tta = fusion, tta
         V, J = have.shape

@@ -108,7 +108,7 @@ def info(
     typer.echo(f"  {'pyk4a':<15} {kinect}" + ("  (extra [kinect]: Azure Kinect capture unavailable)" if kinect == "not installed" else ""))
     for line in _opencv_lines():
         typer.echo(line)
-    from analysis.hand_model import resolve
+    from analysis.hands.hand_model import resolve
 
     try:
         typer.echo(f"hand model: {resolve().describe()}")
@@ -131,7 +131,7 @@ def info(
     typer.echo("settings:")
     for key, value, help_text in settings_table(proc.settings):
         typer.echo(f"  {key:<40} {value!r:<8} {help_text}")
-    from analysis.pipeline import STEPS
+    from analysis.pipeline.runner import STEPS
 
     typer.echo("analysis steps: " + " -> ".join(s.name for s in STEPS))
 
@@ -296,11 +296,11 @@ def record(
             )
         )
     if live:
-        from analysis.live import LiveAnalysis
+        from analysis.pipeline.live_analysis import LiveAnalysis
 
         observers.append(LiveAnalysis(rec_rig, proc, stage_models=stage_models, tap_fps=options.tap_fps, fps=fps))
     if rerun:
-        from review.live import LiveView, start_viewer
+        from review.live_view import LiveView, start_viewer
 
         viewer = start_viewer(rerun_bind, rerun_port)
         if viewer.web_url:
@@ -392,8 +392,8 @@ def analyze(
     Exit code: 0 when the verdict is PASS (or no verdict could be given: the reason is printed), 1 when it is FAIL,
     2 for bad input. For a folder: 2 if any session could not be analysed, else 1 if any verdict is FAIL, else 0.
     """
-    from analysis.pipeline import run_pipeline
-    from analysis.verdict import read_report, report_lines
+    from analysis.pipeline.runner import run_pipeline
+    from analysis.verdict.verdict import read_report, report_lines
     from review.build import ANALYZE_STEPS
 
     if not (session / "session.json").is_file() and session.is_dir():
@@ -425,7 +425,7 @@ def _analyze_folder(
     """``analyze`` on a folder of sessions: one process per session, ``jobs`` at a time."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from analysis.batch import analyze_sessions, find_sessions
+    from analysis.pipeline.batch import analyze_sessions, find_sessions
 
     if from_step is not None:
         raise AsmcheckError(folder, "--from applies to one SESSION; for a folder of sessions use --force or change the settings")
@@ -484,7 +484,7 @@ def review(
     The native viewer needs a display; `--serve` serves the web viewer on 127.0.0.1 and prints the URL to open; `--save PATH`
     writes the recording elsewhere and opens nothing.
     """
-    from analysis.pipeline import load_session_procedure, run_pipeline
+    from analysis.pipeline.runner import load_session_procedure, run_pipeline
     from recorder.session import open_session
     from review import viewer
     from review.build import OUTPUT, STEP, write_review
@@ -655,7 +655,7 @@ def calibrate_run(
     import json
 
     import calib_data
-    from analysis.calibration import CalibSettings, calibrate_rig, intrinsics_to_dict, load_initial_intrinsics, report_lines
+    from analysis.calibration.chessboard import CalibSettings, calibrate_rig, intrinsics_to_dict, load_initial_intrinsics, report_lines
     from recorder.rig import save_rig
     from recorder.sim.calibration import parse_pattern
 
@@ -752,8 +752,8 @@ def template_add(
     settings: SetOpt = None,
 ) -> None:
     """Register an analysed, correct SESSION's actions as the standard template of its procedure."""
-    from analysis.pipeline import load_session_procedure
-    from analysis.templates import add_template
+    from analysis.pipeline.runner import load_session_procedure
+    from analysis.verdict.templates import add_template
     from recorder.session import open_session
 
     proc = load_session_procedure(open_session(session), procedure, settings or ())
@@ -823,7 +823,7 @@ def train_stages(
     Labels come from each session's stage_labels.csv (start_s,end_s,stage; seconds from the first frame) where an engineer wrote
     one, else from the simulator's truth. Sessions are split, never frames: the last --val sessions validate.
     """
-    from analysis.stage_models import train_stage_models
+    from analysis.stages.models import train_stage_models
     from recorder.config import load_procedure
 
     with _progress_bar("train") as bar:
@@ -873,8 +873,8 @@ def eval_stages(
     confusion, how many (group, single) pairs the group wins, and a 95% interval of the difference
     of the modes' means that draws sessions and models again.
     """
-    from analysis.stage_eval import compare_modes, comparison_lines, eval_lines, evaluate_session, summarise, view_confusions
-    from analysis.stage_models import StageModels
+    from analysis.stages.evaluation import compare_modes, comparison_lines, eval_lines, evaluate_session, summarise, view_confusions
+    from analysis.stages.models import StageModels
     from recorder.config import load_procedure
 
     proc = load_procedure(procedure, settings or ())
@@ -901,14 +901,14 @@ SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of traini
 
 
 def _load_motions(specs: list[str]):
-    from analysis.motion_data import load_data
+    from analysis.similarity.motion_data import load_data
 
     return [m for spec in specs for m in load_data(spec)]
 
 
 def _similarity_config(name: str, epochs: int | None):
-    from analysis.similarity_eval import with_epochs
-    from analysis.similarity_model import THESIS_CONFIG, ModelConfig
+    from analysis.similarity.evaluation import with_epochs
+    from analysis.similarity.model import THESIS_CONFIG, ModelConfig
 
     if name not in ("default", "thesis"):
         raise AsmcheckError(None, f"--config {name!r}: expected default or thesis")
@@ -946,7 +946,7 @@ def train_similarity(
     Data: fpha:DIR (FPHA's Hand_pose_annotation_v1), or sessions:DIR (analysed sessions; actions the simulator's truth marks as
     done with the wrong motion are their own class). Fine-tuning an FPHA model on session data: --init MODEL_DIR.
     """
-    from analysis.similarity_eval import train_and_save
+    from analysis.similarity.evaluation import train_and_save
 
     if out.exists() and any(out.iterdir()):
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
@@ -955,8 +955,8 @@ def train_similarity(
     if init is not None:
         if config is not None:
             raise AsmcheckError(init, "--init takes the configuration of that model: leave out --config")
-        from analysis.similarity_eval import with_epochs
-        from analysis.similarity_model import load_model
+        from analysis.similarity.evaluation import with_epochs
+        from analysis.similarity.model import load_model
 
         base = load_model(init)
         cfg = with_epochs(base.config, epochs)
@@ -993,9 +993,9 @@ def eval_score(
 ) -> None:
     """Calibrate settings.score.threshold: score every action against the template; print the threshold that best
     separates correct from wrong-motion actions."""
-    from analysis.score import calibrate_threshold
-    from analysis.similarity_model import load_model
-    from analysis.templates import load_template, template_dir
+    from analysis.similarity.model import load_model
+    from analysis.verdict.score import calibrate_threshold
+    from analysis.verdict.templates import load_template, template_dir
     from recorder.config import load_procedure
 
     proc = load_procedure(procedure, settings or ())
@@ -1033,8 +1033,8 @@ def eval_similarity(
     epochs: EpochsOpt = None,
 ) -> None:
     """Pair accuracy, ROC-AUC and F1 (threshold from validation data only), with a DTW baseline on the same pairs; first line `accuracy: 0.xxx`."""
-    from analysis.similarity_eval import evaluate_saved, protocol_a, protocol_b, table_lines
-    from analysis.similarity_model import THESIS_CONFIG, load_model
+    from analysis.similarity.evaluation import evaluate_saved, protocol_a, protocol_b, table_lines
+    from analysis.similarity.model import THESIS_CONFIG, load_model
 
     motions = _load_motions(data)
     if model is not None:
@@ -1088,7 +1088,7 @@ def bench_fusion(
     mediapipe: Annotated[bool, typer.Option(help="Also time MediaPipe per frame per view.")] = True,
 ) -> None:
     """3D fusion: error per solver variant on simulator truth, and batched vs per-point solver speed."""
-    from analysis.bench import fusion_benchmark, fusion_lines
+    from analysis.pipeline.pipeline_bench import fusion_benchmark, fusion_lines
 
     for line in fusion_lines(fusion_benchmark(session, noise_px, missing, seed, mediapipe)):
         typer.echo(line)
@@ -1121,8 +1121,8 @@ def bench_pipeline(
     models with --set (settings.stages.models, settings.score.model, templates.dir) to time the whole pipeline."""
     import tempfile
 
-    from analysis.bench import PipelineVariant, pipeline_benchmark, pipeline_lines
-    from analysis.pipeline import load_session_procedure
+    from analysis.pipeline.pipeline_bench import PipelineVariant, pipeline_benchmark, pipeline_lines
+    from analysis.pipeline.runner import load_session_procedure
     from recorder.session import open_session
     from review.build import ANALYZE_STEPS
 
@@ -1145,7 +1145,7 @@ def bench_stages(
     every: Annotated[int, typer.Option(help="Run the models on every n-th frame set.")] = 1,
 ) -> None:
     """Stage inference: frame sets per second of each model folder on one session (decode and crop, then models + state machine)."""
-    from analysis.bench import stages_benchmark, stages_lines
+    from analysis.pipeline.pipeline_bench import stages_benchmark, stages_lines
 
     for line in stages_lines(stages_benchmark(models, session, every)):
         typer.echo(line)
@@ -1159,7 +1159,7 @@ def bench_similarity(
     seed: SeedOpt = 0,
 ) -> None:
     """Similarity: pairs scored per second (model vs DTW, same pairs) and the training step time of both configurations."""
-    from analysis.bench import similarity_benchmark, similarity_lines
+    from analysis.pipeline.pipeline_bench import similarity_benchmark, similarity_lines
 
     for line in similarity_lines(similarity_benchmark(model, _load_motions(data), pairs, seed)):
         typer.echo(line)
@@ -1171,7 +1171,7 @@ def bench_record(
     workdir: Annotated[Path | None, typer.Option(help="Where to record (default: the system temp folder); the disk under test.", show_default=False)] = None,
 ) -> None:
     """Recording at full size (1920x1080 colour + depth, 2 x 1024x576, 30 fps): drops, queue high-water and CPU per variant."""
-    from recorder.bench import record_benchmark, record_lines
+    from recorder.record_bench import record_benchmark, record_lines
 
     for line in record_lines(record_benchmark(duration, progress=typer.echo, workdir=workdir)):
         typer.echo(line)
@@ -1188,7 +1188,7 @@ def bench_review(
     """Review recording: .rrd size per minute and logging time, H.264 video against JPEG frames, in one run."""
     import tempfile
 
-    from review.bench import review_benchmark, review_lines
+    from review.review_bench import review_benchmark, review_lines
 
     with tempfile.TemporaryDirectory(prefix="asmcheck-bench-") as tmp:
         session = _bench_session(session, duration, Path(tmp))
@@ -1222,7 +1222,7 @@ def export_cmd(
     force: ForceOpt = False,
 ) -> None:
     """Export a session's 3D hand keypoints."""
-    from analysis.keypoints3d import export_csv
+    from analysis.hands.keypoints3d import export_csv
 
     _refuse_overwrite(csv, force)
     typer.echo(f"wrote {export_csv(session, csv)}")

@@ -10,7 +10,7 @@
    fine-tuned on 30 analysed sessions) with its calibrated threshold.
 3. Analyse the template session and register it as the procedure's standard template.
 4. Analyse every test session (``--jobs`` at a time) and compare each verdict with the simulator's
-   truth (:func:`analysis.verdict.check_against_truth`).
+   truth (:func:`analysis.verdict.verdict.check_against_truth`).
 
 Everything is resumable: sessions, templates and analysis steps already in ``OUT`` are kept.
 """
@@ -167,11 +167,11 @@ def run_demo(out: Path, config: DemoConfig | None = None, say: Callable[[str], N
     """Run the demo into ``out`` (see the module docstring).
 
     ``say`` receives one line per stage of the demo, ``on_session`` each test session's
-    :class:`~analysis.batch.SessionResult` as it finishes.
+    :class:`~analysis.pipeline.batch.SessionResult` as it finishes.
     """
-    from analysis.batch import analyze_sessions
-    from analysis.templates import add_template, load_template
-    from analysis.verdict import check_against_truth, read_report
+    from analysis.pipeline.batch import analyze_sessions
+    from analysis.verdict.templates import add_template, load_template
+    from analysis.verdict.verdict import check_against_truth, read_report
     from recorder.config import load_procedure
     from recorder.sim.station import truth_deviations
 

@@ -16,19 +16,19 @@ import cv2
 import numpy as np
 import rerun as rr
 
-from analysis import actions as actions_step
-from analysis import keypoints2d as kp2d_step
-from analysis import keypoints3d as kp3d_step
-from analysis import score as score_step
-from analysis import stages as stages_step
-from analysis import sync as sync_step
-from analysis import verdict as verdict_step
-from analysis.context import StepContext
-from analysis.pipeline import STEPS as PIPELINE_STEPS
-from analysis.pipeline import Step
-from analysis.similarity import resample
-from analysis.sync import read_frame_sets
-from analysis.templates import Template, load_template, template_dir
+from analysis.hands import keypoints2d as kp2d_step
+from analysis.hands import keypoints3d as kp3d_step
+from analysis.pipeline import sync as sync_step
+from analysis.pipeline.context import StepContext
+from analysis.pipeline.runner import STEPS as PIPELINE_STEPS
+from analysis.pipeline.runner import Step
+from analysis.pipeline.sync import read_frame_sets
+from analysis.similarity.features import resample
+from analysis.stages import step as stages_step
+from analysis.verdict import actions as actions_step
+from analysis.verdict import score as score_step
+from analysis.verdict import verdict as verdict_step
+from analysis.verdict.templates import Template, load_template, template_dir
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
 from recorder.session import Session, open_session

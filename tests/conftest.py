@@ -19,7 +19,7 @@ os.environ.setdefault("YOLO_OFFLINE", "1")
 
 
 def _have_hand_model() -> bool:
-    from analysis.hand_model import resolve
+    from analysis.hands.hand_model import resolve
     from recorder.errors import AsmcheckError
 
     try:

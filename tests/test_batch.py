@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from conftest import REPO, needs_hand_model, write_session
 
-from analysis.batch import analyze_sessions, find_sessions
+from analysis.pipeline.batch import analyze_sessions, find_sessions
 from recorder.errors import SessionError
 
 

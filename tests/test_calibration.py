@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import REPO, SHARED_DATA
 
-from analysis.calibration import CalibSettings, Detection, calibrate_intrinsics, calibrate_rig, canonical_orientation, detect_corners
+from analysis.calibration.chessboard import CalibSettings, Detection, calibrate_intrinsics, calibrate_rig, canonical_orientation, detect_corners
 from recorder.errors import CalibrationError
 from recorder.rig import default_rig, load_rig
 from recorder.rig_formats import rig_from_anipose, rig_from_dat, rig_from_opencv_yaml, rig_to_anipose, write_opencv_yaml

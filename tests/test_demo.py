@@ -45,7 +45,7 @@ def test_check_models_names_a_missing_folder(tmp_path: Path) -> None:
 
 def test_shipped_stage_model_reads_rendered_stages() -> None:
     """The shipped classifier on fresh renders (a seed and operator it never saw): the stage of most crops."""
-    from analysis.stage_models import StageModels
+    from analysis.stages.models import StageModels
     from recorder.sim.station import LiveSensor, SimOptions, build_simulation
 
     models = StageModels(STAGE_MODELS)
@@ -68,8 +68,8 @@ def test_shipped_stage_model_reads_rendered_stages() -> None:
 
 def test_shipped_similarity_model_tells_wrong_motions_apart() -> None:
     """On the simulator's motion model (noisy, as fused keypoints): same action done right scores above the same action done wrong."""
-    from analysis.motion_data import simulated_motions
-    from analysis.similarity_model import load_model
+    from analysis.similarity.model import load_model
+    from analysis.similarity.motion_data import simulated_motions
 
     model = load_model(SIMILARITY_MODEL)
     motions = simulated_motions(40, seed=77)

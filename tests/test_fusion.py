@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from analysis.depth import sample_depth
-from analysis.fusion import DISAGREE, OK, ONE_VIEW_DEPTH, REASONS, TOO_FEW, FusionOptions, fuse_points
-from analysis.smoothing import gap_lengths, smooth, thesis_smooth
+from analysis.hands.depth import sample_depth
+from analysis.hands.fusion import DISAGREE, OK, ONE_VIEW_DEPTH, REASONS, TOO_FEW, FusionOptions, fuse_points
+from analysis.hands.smoothing import gap_lengths, smooth, thesis_smooth
 from recorder.rig import default_rig, project
 
 RIG = default_rig()
@@ -142,15 +142,15 @@ def sim_hand() -> np.ndarray:
 
 
 def _bone_cv(X: np.ndarray) -> np.ndarray:
-    from analysis.fusion import HAND_BONES
+    from analysis.hands.fusion import HAND_BONES
 
     d = np.linalg.norm(X[:, HAND_BONES[:, 1]] - X[:, HAND_BONES[:, 0]], axis=-1)
     return np.nanstd(d, axis=0) / np.nanmean(d, axis=0)
 
 
 def test_bone_prior_keeps_an_exact_hand_and_steadies_a_noisy_one(sim_hand, monkeypatch) -> None:
-    from analysis.fusion import HAND_BONES, bone_lengths, refine_bones
-    from analysis.keypoints3d import fuse_session
+    from analysis.hands.fusion import HAND_BONES, bone_lengths, refine_bones
+    from analysis.hands.keypoints3d import fuse_session
 
     T = len(sim_hand)
     assert _bone_cv(sim_hand).max() < 1e-6  # the simulator's bones are rigid
@@ -173,7 +173,7 @@ def test_bone_prior_keeps_an_exact_hand_and_steadies_a_noisy_one(sim_hand, monke
     err_free, err_prior = (np.nanmedian(np.linalg.norm(Y - sim_hand, axis=-1)) for Y in (free, X))
     assert err_prior < err_free
     assert np.nanmedian(prior["reproj_px"]) < 3.0  # still agrees with the images (2 px noise)
-    monkeypatch.setattr("analysis.fusion.BONE_CHUNK", 7)  # solved in chunks of frames: the same result
+    monkeypatch.setattr("analysis.hands.fusion.BONE_CHUNK", 7)  # solved in chunks of frames: the same result
     chunked = fuse_session(RIG, noisy[:, :, None], None, FusionOptions(use_depth=False, bone_weight=1.0))
     np.testing.assert_array_equal(chunked["X"], prior["X"])
     with pytest.raises(ValueError, match="lengths"):
@@ -181,7 +181,7 @@ def test_bone_prior_keeps_an_exact_hand_and_steadies_a_noisy_one(sim_hand, monke
 
 
 def test_fusion_benchmark_on_a_small_simulated_session(tmp_path) -> None:
-    from analysis.bench import accuracy_table, fusion_lines, prepare, speed
+    from analysis.pipeline.pipeline_bench import accuracy_table, fusion_lines, prepare, speed
     from recorder.sim.station import SimOptions, simulate_session
 
     path = simulate_session(tmp_path / "s", SimOptions(seed=5, operator=1, scale=0.25, fps=3.0, duration_s=15.0)).path

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from analysis import hand_model
+from analysis.hands import hand_model
 from recorder.errors import AsmcheckError
 
 

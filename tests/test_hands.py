@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from analysis.fusion import FusionOptions
-from analysis.hands import assign_slots, chirality, match_views, steady_chirality
-from analysis.keypoints3d import fuse_session
+from analysis.hands.fusion import FusionOptions
+from analysis.hands.keypoints3d import fuse_session
+from analysis.hands.slots import assign_slots, chirality, match_views, steady_chirality
 from recorder.rig import default_rig, project
 from recorder.sim.motion import OperatorStyle, build_timeline
 from recorder.sim.scene import Station

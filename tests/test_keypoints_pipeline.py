@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from conftest import REPO, SHARED_DATA, needs_hand_model
 
-from analysis.fusion import REASONS
-from analysis.keypoints3d import read_keypoints3d
-from analysis.pipeline import run_pipeline, step_names
+from analysis.hands.fusion import REASONS
+from analysis.hands.keypoints3d import read_keypoints3d
+from analysis.pipeline.runner import run_pipeline, step_names
 from recorder.errors import AsmcheckError
 
 needs_model = needs_hand_model

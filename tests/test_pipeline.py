@@ -4,9 +4,9 @@ from pathlib import Path
 
 import pytest
 
-from analysis import pipeline
-from analysis.pipeline import STEPS, Step, run_pipeline
-from analysis.sync import read_frame_sets
+from analysis.pipeline import runner as pipeline
+from analysis.pipeline.runner import STEPS, Step, run_pipeline
+from analysis.pipeline.sync import read_frame_sets
 from recorder.errors import ConfigError, SessionError
 
 SYNC = STEPS[:1]  # the runner's behaviour, tested on its first step alone

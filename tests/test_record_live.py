@@ -64,7 +64,7 @@ def _spec(cam):
 def test_live_view_logs_views_prompts_and_stage(tmp_path: Path) -> None:
     from rerun.chunk import RrdReader
 
-    from review.live import LIVE_STAGE, LiveView
+    from review.live_view import LIVE_STAGE, LiveView
 
     rig = small_rig()
     rrd = tmp_path / "live.rrd"
@@ -87,7 +87,7 @@ def test_live_view_logs_views_prompts_and_stage(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_live_viewer_listens_on_loopback_only(tmp_path: Path) -> None:
-    from review.live import LiveView, start_viewer
+    from review.live_view import LiveView, start_viewer
     from review.viewer import free_port
 
     port = free_port()
@@ -110,7 +110,7 @@ def test_live_viewer_listens_on_loopback_only(tmp_path: Path) -> None:
 @pytest.mark.skipif(not CLIP.is_dir(), reason=f"real two-camera clip not found at {CLIP}")
 def test_live_analysis_sees_the_real_hand_enter_an_area(tmp_path: Path) -> None:
     """Replay the real clip as a live source; live analysis moves the prompts on when the hand enters area 1."""
-    from analysis.live import LiveAnalysis
+    from analysis.pipeline.live_analysis import LiveAnalysis
     from recorder.importer import import_videos
 
     media = CLIP / "media"
@@ -125,7 +125,7 @@ def test_live_analysis_sees_the_real_hand_enter_an_area(tmp_path: Path) -> None:
     for i in range(0, 120, 6):
         px = probe.hand_px({n: f[i] for n, f in frames.items()}, int((ts[i] - ts[0]) // 1_000_000))
         if np.isfinite(px[:, 0, 0]).all():
-            from analysis.fusion import fuse_points
+            from analysis.hands.fusion import fuse_points
 
             palms.append(np.nanmean(fuse_points(rig, px[:, [0, 5, 9, 13, 17]], None).X, axis=0))
     probe.close()

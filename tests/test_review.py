@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from conftest import REPO, needs_hand_model
 
-from analysis.keypoints3d import read_keypoints3d
-from analysis.stages import read_stages
+from analysis.hands.keypoints3d import read_keypoints3d
+from analysis.stages.step import read_stages
 from recorder.errors import AsmcheckError, SessionError
 
 pytestmark = needs_hand_model
@@ -22,8 +22,8 @@ pytestmark = needs_hand_model
 @pytest.fixture(scope="module")
 def analysed(tmp_path_factory) -> Path:
     """A small simulated session analysed by every step, the review included (tiny stage model)."""
-    from analysis.pipeline import STEPS, run_pipeline
-    from analysis.stage_models import train_stage_models
+    from analysis.pipeline.runner import STEPS, run_pipeline
+    from analysis.stages.models import train_stage_models
     from recorder.config import load_procedure
     from recorder.sim.station import SimOptions, simulate_session
     from review.build import STEP
@@ -49,7 +49,7 @@ def _column(store, entity: str, component: str, index: str = "frame"):
 
 
 def test_recording_holds_the_session_and_its_analysis(analysed: Path) -> None:
-    from analysis.sync import read_frame_sets
+    from analysis.pipeline.sync import read_frame_sets
 
     store = _store(analysed / "analysis" / "review.rrd")
     entities = {line.split()[0] for line in store.summary().splitlines() if line.startswith("/")}
@@ -188,7 +188,7 @@ def _write_actions(session: Path, T: int, cuts: list[int]) -> list[dict]:
 
 
 def test_template_beside_the_session(analysed: Path, tmp_path: Path) -> None:
-    from analysis.templates import add_template, load_template
+    from analysis.verdict.templates import add_template, load_template
     from recorder.config import load_procedure
     from recorder.session import open_session
     from review.build import align_template, write_review

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import REPO, SHARED_DATA
 
-from analysis.motion_data import FPHA_TO_MEDIAPIPE, Motion, load_fpha, read_fpha_skeleton
-from analysis.similarity import Normalisation, best_threshold, draw_pairs, dtw_distance, features, pair_metrics, resample
+from analysis.similarity.features import Normalisation, best_threshold, draw_pairs, dtw_distance, features, pair_metrics, resample
+from analysis.similarity.motion_data import FPHA_TO_MEDIAPIPE, Motion, load_fpha, read_fpha_skeleton
 from recorder.errors import AsmcheckError
 
 FPHA = SHARED_DATA / "fpha"
@@ -116,7 +116,7 @@ def test_dtw_pairs_and_metrics() -> None:
 def test_training_learns_and_the_saved_model_scores_the_same(tmp_path: Path) -> None:
     import dataclasses
 
-    from analysis.similarity_model import ModelConfig, load_model, save_model, score_pairs, train
+    from analysis.similarity.model import ModelConfig, load_model, save_model, score_pairs, train
 
     rng = np.random.default_rng(3)
     train_m = [_motion(k % 2, int(rng.integers(25, 45)), rng) for k in range(40)]
@@ -155,7 +155,7 @@ def test_train_and_eval_similarity_commands(tmp_path: Path) -> None:
 
 def test_simulated_motions_follow_the_simulator_truth() -> None:
     """sim:N motions: one per executed action, cut around grasp..release, noisy, wrong-motion actions labelled apart."""
-    from analysis.motion_data import SimulatedNoise, load_data, parse_data_spec, simulated_motions
+    from analysis.similarity.motion_data import SimulatedNoise, load_data, parse_data_spec, simulated_motions
     from recorder.config import load_procedure
     from recorder.sim.motion import OperatorStyle, action_windows, build_timeline, hand_joints
     from recorder.sim.scene import Station

@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 from conftest import HAVE_HAND_MODEL, REPO
 
-from analysis.stage_models import LABELS_FILE, StageModels, cell_items, cells, crop, fixture_roi, session_samples, stage_strides, train_stage_models
+from analysis.stages.models import LABELS_FILE, StageModels, cell_items, cells, crop, fixture_roi, session_samples, stage_strides, train_stage_models
 from recorder.config import load_procedure
 from recorder.errors import AsmcheckError
 from recorder.rig import default_rig, project
 
 
 def sequence_lookup(seq: np.ma.MaskedArray):
-    """``consensus_at(k, t)`` for :func:`analysis.stages.run_state_machine` over one precomputed ``(T,)`` consensus."""
+    """``consensus_at(k, t)`` for :func:`analysis.stages.step.run_state_machine` over one precomputed ``(T,)`` consensus."""
     return lambda k, t: None if np.ma.getmaskarray(seq)[t] else int(np.ma.getdata(seq)[t])
 
 
@@ -126,7 +126,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64, stride=2, batch=16, group_init=True, cell_epochs=1, cell_images="all"
     )
     assert set(manifest["cells"]) == {"1", "2", "3", "4", "5", "6"} and manifest["cells"]["3"]["classes"] == [2, 3, 4]
-    from analysis.stage_models import ultralytics_config_dir
+    from analysis.stages.models import ultralytics_config_dir
 
     assert os.environ["YOLO_CONFIG_DIR"] == str(ultralytics_config_dir()) and ultralytics_config_dir().is_dir()  # not in the removed temp dir
     assert manifest["sampling"] == {"stride": 2, "short_stages": "even"}
@@ -138,9 +138,9 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     with pytest.raises(ValueError, match="tta: expected one of flip, none, got 'rotate'"):
         models.scores(3, np.zeros((1, 64, 64, 3), np.uint8), "rotate")
     # the lazy inference (only the cells around the active stage run, in chunks) reads what the models give on every input
-    from analysis.stage_eval import evaluate_session
-    from analysis.stages import infer, prepare_views, read_stage, window_cells
-    from analysis.sync import match_frame_sets
+    from analysis.pipeline.sync import match_frame_sets
+    from analysis.stages.evaluation import evaluate_session
+    from analysis.stages.step import infer, prepare_views, read_stage, window_cells
     from recorder.session import open_session
 
     session = open_session(tiny_sessions[1])
@@ -166,7 +166,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         assert 0 < cells.evaluated <= have.sum() * cells_per_stage * (1 + len(timeline.transitions))
         np.testing.assert_array_equal(timeline.active, evaluate_session(models, tiny_sessions[1], proc, settings).active)
     if HAVE_HAND_MODEL:  # the live view reads the views as the stages step does (active stage 1 at the start)
-        from analysis.live import LiveAnalysis
+        from analysis.pipeline.live_analysis import LiveAnalysis
 
         live = LiveAnalysis(session.rig(), proc, stage_models=tmp_path / "group")
         spy(live.models)
@@ -202,7 +202,7 @@ def test_cells_start_from_the_base_models_weights() -> None:
     import torch
     from ultralytics.nn.tasks import ClassificationModel
 
-    from analysis.stage_models import _start_from
+    from analysis.stages.models import _start_from
 
     base = ClassificationModel("yolov8n-cls.yaml", nc=6, verbose=False)
     cell = ClassificationModel("yolov8n-cls.yaml", nc=3, verbose=False)
@@ -222,7 +222,7 @@ def test_cells_start_from_the_base_models_weights() -> None:
 
 
 def test_consensus_and_state_machine() -> None:
-    from analysis.stages import consensus, run_state_machine
+    from analysis.stages.step import consensus, run_state_machine
 
     pred = np.ma.array([[1, 2, 2, 2], [1, 2, 3, 2], [1, 2, 2, 2]], mask=[[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]])
     assert consensus(pred, "all").tolist() == [1, 2, None, None]
@@ -240,7 +240,7 @@ def test_consensus_and_state_machine() -> None:
 
 
 def test_the_mean_consensus_lets_a_confident_view_outweigh_two_hesitant_ones() -> None:
-    from analysis.stages import views_consensus
+    from analysis.stages.step import views_consensus
 
     # active stage 2 of a group (cells 1, 2, 3); three views at two frame sets
     p = np.zeros((3, 2, 6))
@@ -260,7 +260,7 @@ def test_the_mean_consensus_lets_a_confident_view_outweigh_two_hesitant_ones() -
 
 
 def test_a_tolerated_frame_set_neither_breaks_nor_counts() -> None:
-    from analysis.stages import run_state_machine
+    from analysis.stages.step import run_state_machine
 
     one = np.ma.array([1] * 5 + [2] * 6 + [0] + [2] * 4 + [1] * 3, mask=[False] * 11 + [True] + [False] * 7)  # one frame set without consensus
     central = np.ma.array([1] * 5 + [2] * 6 + [1] + [2] * 4 + [1] * 3)  # one of the active stage
@@ -278,7 +278,7 @@ def test_a_tolerated_frame_set_neither_breaks_nor_counts() -> None:
 
 
 def test_training_defaults_depend_on_the_mode() -> None:
-    from analysis.stage_models import training_defaults
+    from analysis.stages.models import training_defaults
 
     assert training_defaults("group", None, None) == (8, "all")
     assert training_defaults("group", None, None, from_single=True) == (10, "all")  # the single model the cells start from
@@ -291,7 +291,7 @@ def test_training_defaults_depend_on_the_mode() -> None:
 
 
 def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
-    from analysis.stages import neighbour_vote
+    from analysis.stages.step import neighbour_vote
 
     def probs(**by_stage: float) -> np.ndarray:
         p = np.zeros(6)
@@ -321,7 +321,7 @@ def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
 
 
 def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
-    from analysis.stages import consensus, redate_onsets, run_state_machine, vote_evidence
+    from analysis.stages.step import consensus, redate_onsets, run_state_machine, vote_evidence
 
     # three views; stage 2 from frame set 20, but one view lags and at 23-24 two views flicker back to 1
     votes = np.ones((3, 60), np.int64)
@@ -357,7 +357,7 @@ def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
 
 
 class _TableModels:
-    """Stands in for :class:`StageModels` in :class:`analysis.stages.LazyCells`: ``scores`` looks the
+    """Stands in for :class:`StageModels` in :class:`analysis.stages.step.LazyCells`: ``scores`` looks the
     per-stage probabilities up in a table; an input image is its ``(view, frame set)`` index, so it
     has no mirror image (``settings.stages.tta = "none"``)."""
 
@@ -371,7 +371,7 @@ class _TableModels:
 
 
 def test_soft_onsets_weigh_the_views_probabilities() -> None:
-    from analysis.stages import infer, toward
+    from analysis.stages.step import infer, toward
     from recorder.config import StageSettings
 
     # one model, three views; stage 1 (at 14-15 with 0.3 for stage 3), at 16-19 every view's best guess
@@ -401,7 +401,7 @@ def test_soft_onsets_weigh_the_views_probabilities() -> None:
 
 
 def test_frame_sets_between_samples_take_the_nearest() -> None:
-    from analysis.stages import nearest_sample
+    from analysis.stages.step import nearest_sample
 
     chosen = np.arange(0, 11, 3)  # the models ran on 0, 3, 6, 9
     assert chosen[nearest_sample(chosen, 11)].tolist() == [0, 0, 3, 3, 3, 6, 6, 6, 9, 9, 9]
@@ -417,9 +417,9 @@ def test_frame_sets_between_samples_take_the_nearest() -> None:
 def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     import torch
 
-    from analysis.pipeline import STEPS, run_pipeline
-    from analysis.stage_eval import evaluate_session, summarise
-    from analysis.stages import read_stages
+    from analysis.pipeline.runner import STEPS, run_pipeline
+    from analysis.stages.evaluation import evaluate_session, summarise
+    from analysis.stages.step import read_stages
 
     proc = load_procedure()
     train_stage_models(tiny_sessions, tmp_path / "single", proc, mode="single", epochs=1, imgsz=64, stride=2, batch=16)
@@ -444,8 +444,8 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
 
 
 def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path) -> None:
-    from analysis.stage_eval import evaluate_session, summarise
-    from analysis.stage_models import letterbox
+    from analysis.stages.evaluation import evaluate_session, summarise
+    from analysis.stages.models import letterbox
     from recorder.session import open_session
 
     proc = load_procedure()
@@ -499,7 +499,7 @@ def test_labels_from_an_engineers_csv(tiny_sessions, tmp_path: Path) -> None:
 
 
 def test_actions_from_transitions_and_the_hand() -> None:
-    from analysis.actions import in_area, segment_actions
+    from analysis.verdict.actions import in_area, segment_actions
 
     proc = load_procedure()
     T = 200
@@ -524,7 +524,7 @@ def test_actions_from_transitions_and_the_hand() -> None:
 
 
 def test_summary_per_view_and_by_transition() -> None:
-    from analysis.stage_eval import SessionEval, eval_lines, summarise
+    from analysis.stages.evaluation import SessionEval, eval_lines, summarise
 
     truth = np.array([1] * 10 + [2] * 10 + [3] * 10)
     per_view = np.stack([truth, np.where(np.arange(30) < 12, 1, truth), np.full(30, 2)])  # right, 2 frames late, stuck at 2
@@ -541,7 +541,7 @@ def test_summary_per_view_and_by_transition() -> None:
 
 
 def test_modes_compared_over_models_and_sessions() -> None:
-    from analysis.stage_eval import SessionEval, compare_modes, comparison_lines, recall_and_adjacent, view_confusion
+    from analysis.stages.evaluation import SessionEval, compare_modes, comparison_lines, recall_and_adjacent, view_confusion
 
     truth = np.array([1] * 4 + [2] * 4 + [3] * 2)
     per_view = np.ma.array(np.stack([truth, np.where(np.arange(10) == 4, 1, truth)]), mask=np.zeros((2, 10), bool))

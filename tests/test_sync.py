@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from analysis.sync import estimate_dropped, match_frame_sets, nearest_unique, read_frame_sets, write_frame_sets
+from analysis.pipeline.sync import estimate_dropped, match_frame_sets, nearest_unique, read_frame_sets, write_frame_sets
 from recorder.config import SyncSettings
 from recorder.errors import ConfigError
 

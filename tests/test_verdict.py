@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from test_similarity import _motion
 
-from analysis.actions import segment_actions
-from analysis.score import score_actions
-from analysis.templates import Template
-from analysis.verdict import check_against_truth, decide, report_lines
+from analysis.verdict.actions import segment_actions
+from analysis.verdict.score import score_actions
+from analysis.verdict.templates import Template
+from analysis.verdict.verdict import check_against_truth, decide, report_lines
 from recorder.config import load_procedure
 
 PROC = load_procedure()
@@ -154,7 +154,7 @@ def test_stage_jump_is_a_skip() -> None:
 
 def test_score_actions_with_a_trained_model(tmp_path: Path) -> None:
     """A real (small) Siamese model: the template's own motion kind passes, the other kind fails, too little hand is unscored."""
-    from analysis.similarity_model import ModelConfig, train
+    from analysis.similarity.model import ModelConfig, train
 
     rng = np.random.default_rng(5)
     train_m = [_motion(k % 2, int(rng.integers(25, 45)), rng) for k in range(40)]
@@ -163,7 +163,7 @@ def test_score_actions_with_a_trained_model(tmp_path: Path) -> None:
 
     class Loaded:  # what load_model returns: .score(motions, pairs)
         def score(self, motions, pairs):
-            from analysis.similarity_model import score_pairs
+            from analysis.similarity.model import score_pairs
 
             return score_pairs(result.network, motions, pairs, result.config.normalisation)
 
@@ -182,7 +182,7 @@ def test_score_actions_with_a_trained_model(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("missing_key", ["model", "template"])
 def test_score_step_is_skipped_with_a_reason(tmp_path: Path, missing_key: str) -> None:
-    from analysis.score import missing
+    from analysis.verdict.score import missing
     from recorder.config import default_procedure_path, procedure_from_dict, read_toml
 
     data = read_toml(default_procedure_path())

@@ -21,7 +21,7 @@ import mediapipe as mp
 from mediapipe.tasks.python import BaseOptions
 from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode
 
-from analysis.hand_model import resolve
+from analysis.hands.hand_model import resolve
 from recorder.session import open_session
 from recorder.sim.station import load_truth
 

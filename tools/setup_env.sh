@@ -40,6 +40,6 @@ pip uninstall -q -y opencv-python opencv-contrib-python opencv-contrib-python-he
 pip install -q --no-deps -c constraints.txt opencv-python-headless
 "$VENV/bin/python" tools/check_env.py
 echo "setup: provisioning MediaPipe's hand landmarker model"
-"$VENV/bin/python" -m analysis.hand_model
+"$VENV/bin/python" -m analysis.hands.hand_model
 echo "$want" > "$STAMP"
 echo "setup: done ($VENV)"

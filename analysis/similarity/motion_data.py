@@ -230,8 +230,8 @@ def simulated_motions(
 
 def session_actions(session_path: Path) -> list[Motion]:
     """The actions of an analysed session (``analysis/keypoints3d.parquet`` + ``analysis/actions.json``), right hand."""
-    from analysis import actions as actions_step
-    from analysis.keypoints3d import OUTPUT, read_keypoints3d
+    from analysis.hands.keypoints3d import OUTPUT, read_keypoints3d
+    from analysis.verdict import actions as actions_step
 
     session_path = Path(session_path)
     acts = actions_step.read_actions(session_path)
@@ -247,7 +247,7 @@ def fused_span(joints: np.ndarray) -> np.ndarray:
     """``(T, 21, 3)`` joints from the first to the last frame in which every joint was fused.
 
     Frames in between without a fused hand stay NaN, so that the motion keeps its timing (the
-    model's normalisation interpolates them, :func:`analysis.similarity.fill_gaps`); leaving them
+    model's normalisation interpolates them, :func:`analysis.similarity.features.fill_gaps`); leaving them
     out would join the two sides of a gap as if no time had passed. Empty when no frame is fused.
     """
     full = np.flatnonzero(np.all(np.isfinite(joints), axis=(1, 2)))

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.context import StepContext, read_output_json
-from analysis.keypoints3d import OUTPUT as KEYPOINTS
-from analysis.keypoints3d import read_keypoints3d
-from analysis.stages import OUTPUT as STAGES
-from analysis.stages import TRANSITIONS, read_stages
+from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
+from analysis.hands.keypoints3d import read_keypoints3d
+from analysis.pipeline.context import StepContext, read_output_json
+from analysis.stages.step import OUTPUT as STAGES
+from analysis.stages.step import TRANSITIONS, read_stages
 from recorder.config import Procedure, WorkArea
 
 OUTPUT = "actions.json"

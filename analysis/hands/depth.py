@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from analysis import keypoints2d
-from analysis.context import StepContext
-from analysis.sync import OUTPUT as SYNC_OUTPUT
-from analysis.sync import read_frame_sets
+from analysis.hands import keypoints2d
+from analysis.pipeline.context import StepContext
+from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
+from analysis.pipeline.sync import read_frame_sets
 from recorder.arrays import check_shape
 
 OUTPUT = "depth.npz"

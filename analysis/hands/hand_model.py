@@ -85,7 +85,7 @@ def resolve(explicit: str | Path | None = None) -> HandModel:
         candidates.append((cache_path(), "user cache"))
     path, source = candidates[0]
     if not path.is_file():
-        raise AsmcheckError(path, f"hand landmarker model not found ({source}); run `make setup` or `python -m analysis.hand_model` to provision it")
+        raise AsmcheckError(path, f"hand landmarker model not found ({source}); run `make setup` or `python -m analysis.hands.hand_model` to provision it")
     _check_bundle(path)
     return HandModel(path, source, _digest(path))
 

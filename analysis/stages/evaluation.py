@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.stage_models import StageModels
-from analysis.stages import infer, prepare_views
-from analysis.sync import match_frame_sets
+from analysis.pipeline.sync import match_frame_sets
+from analysis.stages.models import StageModels
+from analysis.stages.step import infer, prepare_views
 from recorder.arrays import check_shape
 from recorder.config import Procedure, StageSettings
 from recorder.session import open_session
@@ -42,7 +42,7 @@ class SessionEval:
 
 
 def evaluate_session(models: StageModels, session_path: Path, procedure: Procedure, settings: StageSettings) -> SessionEval:
-    """One held-out session through the stages step's own inference (:func:`analysis.stages.infer`)."""
+    """One held-out session through the stages step's own inference (:func:`analysis.stages.step.infer`)."""
     from recorder.sim.station import load_truth
 
     session = open_session(session_path)

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.motion_data import Motion
-from analysis.similarity import Normalisation, batch_features, best_threshold, draw_pairs, pair_metrics, resample
+from analysis.similarity.features import Normalisation, batch_features, best_threshold, draw_pairs, pair_metrics, resample
+from analysis.similarity.motion_data import Motion
 from recorder.errors import AsmcheckError
 
 logger = logging.getLogger(__name__)

@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from analysis import actions as actions_step
-from analysis import score as score_step
-from analysis.context import StepContext, read_output_json
-from analysis.stages import TRANSITIONS
-from analysis.sync import OUTPUT as SYNC_OUTPUT
-from analysis.sync import read_frame_sets
+from analysis.pipeline.context import StepContext, read_output_json
+from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
+from analysis.pipeline.sync import read_frame_sets
+from analysis.stages.step import TRANSITIONS
+from analysis.verdict import actions as actions_step
+from analysis.verdict import score as score_step
 from recorder.config import Procedure
 
 OUTPUT = "report.json"

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from analysis.depth import sample_depth
-from analysis.fusion import FusionOptions, fuse_points, normalise_views
-from analysis.keypoints3d import fuse_session
-from analysis.smoothing import smooth
-from analysis.sync import match_frame_sets
+from analysis.hands.depth import sample_depth
+from analysis.hands.fusion import FusionOptions, fuse_points, normalise_views
+from analysis.hands.keypoints3d import fuse_session
+from analysis.hands.smoothing import smooth
+from analysis.pipeline.sync import match_frame_sets
 from recorder.rig import reorder_rig
 from recorder.session import open_session
 
@@ -84,7 +84,7 @@ def _fuse(data: FusionBenchData, views: list[int], options: FusionOptions) -> np
 
 def accuracy_table(data: FusionBenchData, window: int = 5, max_gap: int = 5, bone_weights: tuple[float, ...] = (0.3, 1.0, 3.0)) -> list[dict]:
     """Median / p95 3D error (mm) for each solver variant and smoothing (``bone_weights``: the bone-length
-    prior's weights to try, :func:`analysis.fusion.refine_bones`)."""
+    prior's weights to try, :func:`analysis.hands.fusion.refine_bones`)."""
     V = data.px.shape[0]
     variants = [
         ("DLT", list(range(V)), FusionOptions(refine=False, use_depth=False)),
@@ -132,7 +132,7 @@ def speed(data: FusionBenchData, n_loop: int = 1500, bone_weight: float = 0.3) -
     ts = [c.t for c in rig]
     fs = [np.array([c.K[0, 0], c.K[1, 1]]) for c in rig]
     d_all = depth[ok] + opts.depth_offset_mm
-    from analysis.fusion import dlt
+    from analysis.hands.fusion import dlt
 
     Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in rig])
     X0 = dlt(Rt, np.nan_to_num(xy), np.all(np.isfinite(xy), axis=2))
@@ -186,7 +186,7 @@ def mediapipe_ms_per_frame(session_path: Path, frames: int = 90) -> dict[str, fl
     from mediapipe.tasks.python import BaseOptions
     from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode
 
-    from analysis.hand_model import resolve
+    from analysis.hands.hand_model import resolve
 
     session = open_session(session_path)
     model = resolve()
@@ -256,9 +256,9 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
     and without the test-time flip (``settings.stages.tta``; a group also with each fusion)."""
     import dataclasses
 
-    from analysis.stage_models import TTA, StageModels
-    from analysis.stages import FUSIONS, infer, prepare_views
-    from analysis.sync import match_frame_sets
+    from analysis.pipeline.sync import match_frame_sets
+    from analysis.stages.models import TTA, StageModels
+    from analysis.stages.step import FUSIONS, infer, prepare_views
     from recorder.session import open_session
 
     session = open_session(session_path)
@@ -335,9 +335,9 @@ def similarity_benchmark(model_dir: Path, motions: list, n_pairs: int = 2000, se
     DTW on the same pairs; training step time of the default and the thesis configuration."""
     import torch
 
-    from analysis.similarity import draw_pairs
-    from analysis.similarity_eval import dtw_scores
-    from analysis.similarity_model import THESIS_CONFIG, ModelConfig, build_network, load_model
+    from analysis.similarity.evaluation import dtw_scores
+    from analysis.similarity.features import draw_pairs
+    from analysis.similarity.model import THESIS_CONFIG, ModelConfig, build_network, load_model
 
     model = load_model(model_dir)
     pairs = draw_pairs([m.action for m in motions], n_pairs, np.random.default_rng(seed))
@@ -350,7 +350,7 @@ def similarity_benchmark(model_dir: Path, motions: list, n_pairs: int = 2000, se
     t_dtw = time.perf_counter() - t0
     steps = {}
     for name, cfg in (("asmcheck default", ModelConfig()), ("thesis config", THESIS_CONFIG)):
-        from analysis.similarity import batch_features
+        from analysis.similarity.features import batch_features
 
         net = build_network(cfg, 45)
         opt = torch.optim.Adam(net.parameters())
@@ -479,8 +479,8 @@ def pipeline_benchmark(
     (frame sets per second / the reference stream's rate) and the peak resident memory of the
     process tree (the view workers included).
     """
-    from analysis.pipeline import run_pipeline
-    from analysis.sync import read_frame_sets
+    from analysis.pipeline.runner import run_pipeline
+    from analysis.pipeline.sync import read_frame_sets
     from recorder.session import open_session
 
     session = open_session(session_path)

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis import actions as actions_step
-from analysis.keypoints3d import OUTPUT as KEYPOINTS
-from analysis.keypoints3d import read_keypoints3d
+from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
+from analysis.hands.keypoints3d import read_keypoints3d
+from analysis.verdict import actions as actions_step
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
 

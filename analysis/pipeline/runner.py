@@ -1,6 +1,6 @@
 """The ``analyze`` pipeline: an ordered list of steps, each resumable and skipped when up to date.
 
-Each step is a function from a :class:`~analysis.context.StepContext` to files in
+Each step is a function from a :class:`~analysis.pipeline.context.StepContext` to files in
 ``SESSION/analysis/``. After a step succeeds, the runner records a manifest
 (``analysis/.steps/<step>.json``) with the size and modification time of every input and output,
 the step's settings and its version. A later run skips the step while that manifest still matches;
@@ -17,8 +17,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from analysis import actions, depth, keypoints2d, keypoints3d, score, stages, sync, verdict
-from analysis.context import StepContext
+from analysis.hands import depth, keypoints2d, keypoints3d
+from analysis.pipeline import sync
+from analysis.pipeline.context import StepContext
+from analysis.stages import step as stages
+from analysis.verdict import actions, score, verdict
 from recorder.config import Procedure, load_procedure
 from recorder.errors import ConfigError
 from recorder.session import Session, open_session
@@ -80,7 +83,7 @@ def _stage_settings(proc: Procedure) -> dict[str, Any]:
 
 def _score_settings(proc: Procedure) -> dict[str, Any]:
     """The score settings plus the size and time of the model and template files (new ones rerun the step)."""
-    from analysis.templates import template_dir
+    from analysis.verdict.templates import template_dir
 
     files = sorted(Path(proc.settings.score.model).glob("*")) if proc.settings.score.model else []
     files += sorted(template_dir(proc).glob("*"))

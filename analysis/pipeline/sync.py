@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from analysis.context import StepContext
+from analysis.pipeline.context import StepContext
 from recorder.arrays import check_shape
 from recorder.config import SyncSettings
 from recorder.errors import ConfigError, SessionError

@@ -1,6 +1,6 @@
 """Array code for action similarity (thesis 3.3): normalisation, pairs, the DTW baseline, metrics.
 
-Everything here is numpy; the Transformer Siamese model is in :mod:`analysis.similarity_model`.
+Everything here is numpy; the Transformer Siamese model is in :mod:`analysis.similarity.model`.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-from analysis.motion_data import Motion
+from analysis.similarity.motion_data import Motion
 from recorder.arrays import check_shape
 
 FEATURES = 63

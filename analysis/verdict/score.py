@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from analysis import actions as actions_step
-from analysis.context import StepContext, read_output_json
-from analysis.keypoints3d import OUTPUT as KEYPOINTS
-from analysis.keypoints3d import read_keypoints3d
-from analysis.motion_data import Motion, fused_count, fused_span
-from analysis.templates import Template, load_template
+from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
+from analysis.hands.keypoints3d import read_keypoints3d
+from analysis.pipeline.context import StepContext, read_output_json
+from analysis.similarity.motion_data import Motion, fused_count, fused_span
+from analysis.verdict import actions as actions_step
+from analysis.verdict.templates import Template, load_template
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
 
@@ -34,7 +34,7 @@ OUTPUT = "scores.json"
 
 def action_motion(X: np.ndarray, start: int, end: int) -> tuple[np.ndarray, float]:
     """One action's hand: ``(F, 21, 3)`` metres from its first to its last frame set with a fused
-    hand (frame sets between without one stay NaN: :func:`~analysis.motion_data.fused_span`), and the
+    hand (frame sets between without one stay NaN: :func:`~analysis.similarity.motion_data.fused_span`), and the
     share of the action's frame sets with a fused hand."""
     seg = X[start : end + 1]
     return fused_span(seg), fused_count(seg) / len(seg) if len(seg) else 0.0
@@ -52,7 +52,7 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
     template
         The procedure's registered template.
     model
-        A loaded :class:`~analysis.similarity_model.SimilarityModel`.
+        A loaded :class:`~analysis.similarity.model.SimilarityModel`.
     """
     settings = procedure.settings.score
     rows: list[dict] = []
@@ -89,7 +89,7 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
 
 def load_score_model(procedure: Procedure) -> Any:
     """The similarity model named by ``settings.score.model``."""
-    from analysis.similarity_model import load_model
+    from analysis.similarity.model import load_model
 
     return load_model(Path(procedure.settings.score.model))
 
@@ -141,7 +141,7 @@ def calibrate_threshold(session_paths: list[Path], procedure: Procedure, templat
     motion. The threshold that best separates the two (accuracy over actions) is returned with
     the per-action rows. Actions with too little hand data are listed and left out.
     """
-    from analysis.similarity import best_threshold, pair_metrics
+    from analysis.similarity.features import best_threshold, pair_metrics
     from recorder.sim.station import wrong_motion_actions
 
     rows = []

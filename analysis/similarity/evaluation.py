@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.motion_data import Motion
-from analysis.similarity import Normalisation, batch_features, best_threshold, draw_pairs, dtw_distance, pair_metrics
-from analysis.similarity_model import THESIS_CONFIG, ModelConfig, TrainResult, score_pairs, train
+from analysis.similarity.features import Normalisation, batch_features, best_threshold, draw_pairs, dtw_distance, pair_metrics
+from analysis.similarity.model import THESIS_CONFIG, ModelConfig, TrainResult, score_pairs, train
+from analysis.similarity.motion_data import Motion
 
 DTW_NORMALISATION = Normalisation(frame="wrist", scale=True, rotate=False, length="resample", frames=32)  # wrist-centred, scale-normalised
 
@@ -161,7 +161,7 @@ def train_and_save(
     ``data`` names where the motions came from (recorded in ``model.json``), ``init`` is a state
     dict to fine-tune from (``init_source`` names it). Returns the training result.
     """
-    from analysis.similarity_model import save_model
+    from analysis.similarity.model import save_model
 
     train_m, val_m = split_sequences(motions, 0.15, seed)
     val_pairs = draw_pairs([m.action for m in val_m], min(2000, 20 * len(val_m)), np.random.default_rng(seed + 1))

@@ -3,11 +3,11 @@
 Each colour stream is decoded in order and fed to ``HandLandmarker`` in VIDEO mode (timestamps
 from the stream's host clock). Detections keep their slot from frame to frame (nearest wrist),
 slots are matched across views by epipolar geometry, and which slot is the right hand is decided
-in 3D by the fusion step (:func:`analysis.hands.chirality`), never by MediaPipe's handedness label,
+in 3D by the fusion step (:func:`analysis.hands.slots.chirality`), never by MediaPipe's handedness label,
 which swaps on cameras that do not mirror. The result is indexed by the sync step's frame sets:
 ``analysis/keypoints2d.npz`` with ``px (V, T, H, 21, 2)`` pixels per hand slot (NaN where absent),
 ``score (V, T, H)``, ``present (V, T, H)``, and ``dropped (V, T, H)``: detections that fit no hand of
-the world camera (epipolar check, :func:`analysis.hands.match_views`).
+the world camera (epipolar check, :func:`analysis.hands.slots.match_views`).
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from analysis.context import StepContext
-from analysis.hand_model import resolve
-from analysis.hands import assign_slots, match_views
-from analysis.sync import OUTPUT as SYNC_OUTPUT
-from analysis.sync import read_frame_sets
+from analysis.hands.hand_model import resolve
+from analysis.hands.slots import assign_slots, match_views
+from analysis.pipeline.context import StepContext
+from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
+from analysis.pipeline.sync import read_frame_sets
 from recorder.config import KeypointSettings
 from recorder.rig import reorder_rig
 

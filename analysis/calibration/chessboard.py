@@ -501,7 +501,7 @@ def session_to_capture_dir(session_path: Path, out: Path, max_captures: int = 60
     Frame sets come from the sync step's matching (nearest host timestamp); up to
     ``max_captures`` complete sets, evenly spaced over the session, are written as PNG.
     """
-    from analysis.sync import match_frame_sets
+    from analysis.pipeline.sync import match_frame_sets
     from recorder.session import open_session
 
     session = open_session(session_path)

@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from analysis.actions import PALM, in_area
-from analysis.fusion import fuse_points
-from analysis.hand_model import resolve
-from analysis.keypoints2d import landmarker_options
-from analysis.stages import StageFilter, views_consensus, window_cells
+from analysis.hands.fusion import fuse_points
+from analysis.hands.hand_model import resolve
+from analysis.hands.keypoints2d import landmarker_options
+from analysis.stages.step import StageFilter, views_consensus, window_cells
+from analysis.verdict.actions import PALM, in_area
 from recorder.config import Procedure
 from recorder.guidance import Trigger
 from recorder.rig import Rig
@@ -70,7 +70,7 @@ class LiveAnalysis:
         self.models = None
         self.filter = None
         if stage_models is not None:
-            from analysis.stage_models import StageModels
+            from analysis.stages.models import StageModels
 
             self.models = StageModels(stage_models)
             n_stable = max(2, round(settings.stages.n_stable * tap_fps / fps))

@@ -1,12 +1,12 @@
 """Analyse many sessions in parallel processes, each failure isolated and reported.
 
-``analyze_sessions`` runs :func:`analysis.pipeline.run_pipeline` on every session in its own
+``analyze_sessions`` runs :func:`analysis.pipeline.runner.run_pipeline` on every session in its own
 spawned process (``jobs`` at a time). A session that fails (bad input, or a bug) does not stop the
 others: its result carries the error, and the full traceback of an unexpected error is written to
 that session's log. Each worker writes the step lines the terminal would show to
 ``SESSION/analysis/analyze.log``.
 
-The steps are named as ``"module:attribute"`` (a sequence of :class:`~analysis.pipeline.Step`) and
+The steps are named as ``"module:attribute"`` (a sequence of :class:`~analysis.pipeline.runner.Step`) and
 imported in the worker, so that a caller above this layer (the CLI adds the review step) can pass
 its own list without this module importing it.
 """
@@ -105,7 +105,7 @@ def _resolve_steps(ref: str) -> Sequence:
 def analyze_one(
     session: Path,
     *,
-    steps: str = "analysis.pipeline:STEPS",
+    steps: str = "analysis.pipeline.runner:STEPS",
     procedure_path: Path | None = None,
     overrides: Sequence[str] = (),
     force: bool = False,
@@ -113,8 +113,8 @@ def analyze_one(
     workers: int | None = None,
 ) -> SessionResult:
     """Analyse one session and summarise the outcome; never raises for a problem of the session."""
-    from analysis.pipeline import run_pipeline
-    from analysis.verdict import read_report
+    from analysis.pipeline.runner import run_pipeline
+    from analysis.verdict.verdict import read_report
 
     session = Path(session)
     start = time.perf_counter()
@@ -160,7 +160,7 @@ def analyze_sessions(
     sessions: Sequence[Path],
     *,
     jobs: int = 1,
-    steps: str = "analysis.pipeline:STEPS",
+    steps: str = "analysis.pipeline.runner:STEPS",
     procedure_path: Path | None = None,
     overrides: Sequence[str] = (),
     force: bool = False,

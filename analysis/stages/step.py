@@ -27,10 +27,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from analysis.context import StepContext
-from analysis.stage_models import StageModels
-from analysis.sync import OUTPUT as SYNC_OUTPUT
-from analysis.sync import read_frame_sets
+from analysis.pipeline.context import StepContext
+from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
+from analysis.pipeline.sync import read_frame_sets
+from analysis.stages.models import StageModels
 from recorder.arrays import check_shape
 
 FUSIONS = ("active", "neighbours")

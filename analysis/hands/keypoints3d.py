@@ -1,6 +1,6 @@
 """Fusion and smoothing steps: 2D keypoints + depth -> metric 3D hand per frame set.
 
-``keypoints3d`` fuses with :func:`analysis.fusion.fuse_points` (all joints of all hands of all
+``keypoints3d`` fuses with :func:`analysis.hands.fusion.fuse_points` (all joints of all hands of all
 frame sets in one batched solve) and writes ``analysis/keypoints3d_raw.parquet``; ``smooth``
 applies the configured filter and writes ``analysis/keypoints3d.parquet``. Both tables are long:
 one row per (frame set, hand, joint) with ``set_index, time_ns, hand, joint, x_m, y_m, z_m,
@@ -16,12 +16,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from analysis import depth as depth_step
-from analysis import keypoints2d
-from analysis.context import StepContext
-from analysis.fusion import OK, REASONS, FusionOptions, bone_lengths, fuse_points, refine_bones
-from analysis.hands import steady_chirality
-from analysis.smoothing import smooth
+from analysis.hands import depth as depth_step
+from analysis.hands import keypoints2d
+from analysis.hands.fusion import OK, REASONS, FusionOptions, bone_lengths, fuse_points, refine_bones
+from analysis.hands.slots import steady_chirality
+from analysis.hands.smoothing import smooth
+from analysis.pipeline.context import StepContext
 from recorder.errors import SessionError
 from recorder.rig import Rig, reorder_rig
 
@@ -46,7 +46,7 @@ def fuse_session(rig: Rig, px: np.ndarray, depth_mm: np.ndarray | None, options:
     """Fuse ``(V, T, H, 21, 2)`` pixels (+ ``(T, H, 21)`` depth) into arrays shaped ``(T, H, 21, ...)``.
 
     With two or more hand slots, each frame set's slots are re-ordered so slot 0 is the most
-    right-handed (:func:`analysis.hands.steady_chirality`).
+    right-handed (:func:`analysis.hands.slots.steady_chirality`).
     """
     V, T, H = px.shape[:3]
     flat = px.reshape(V, T * H * 21, 2)

@@ -1,0 +1,1 @@
+"""Calibration of the camera rig from board images."""

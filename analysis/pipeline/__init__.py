@@ -1,0 +1,1 @@
+"""The analysis pipeline: step context, frame sets, the runner, batch analysis, live analysis and their benchmark."""

@@ -1,0 +1,1 @@
+"""Action similarity (thesis 3.3): motion data, features, the Siamese Transformer and its evaluation."""

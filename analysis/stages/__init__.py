@@ -1,0 +1,1 @@
+"""Assembly stages (thesis 3.2): decoding the timeline, inference, datasets, training and evaluation."""

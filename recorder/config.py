@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import logging
 import math
 import sys
 import types
@@ -19,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import tomli_w
+
 from recorder.errors import ConfigError
 
 if sys.version_info >= (3, 11):
@@ -27,6 +30,8 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 PROCEDURE_SCHEMA_VERSION = 1
+
+log = logging.getLogger(__name__)
 
 
 def _setting(default: Any, help: str, *, min: float | None = None, max: float | None = None, min_exclusive: bool = False) -> Any:
@@ -80,7 +85,11 @@ class SmoothingSettings:
     """Temporal smoothing of 3D keypoints (thesis 3.1.4)."""
 
     window: int = _setting(5, "window size W in frame sets (thesis: 5)", min=1)
-    method: Literal["thesis", "savgol", "none"] = _setting("savgol", "thesis (trailing mean of W), savgol (centred Savitzky-Golay, order 2, over 2W-1) or none")
+    method: Literal["trailing-mean", "savgol", "none"] = _setting(
+        "savgol",
+        "savgol (default): a centred Savitzky-Golay filter of order 2 over 2W-1 frame sets; trailing-mean: the mean of the last W "
+        "frame sets (thesis); none",
+    )
     max_gap: int = _setting(5, "gaps up to this many frame sets are bridged by the smoother; longer ones stay NaN", min=0)
 
 
@@ -103,9 +112,9 @@ class StageSettings:
     )
     models: str = _setting("", "folder written by `asmcheck train stages` (relative paths: to the working directory); empty: no stage step")
     every: int = _setting(
-        1, "run the stage models on every n-th frame set (a frame set in between takes the nearest one's prediction; README); default: every one", min=1
+        1, "run the stage models on every n-th frame set (a frame set in between takes the nearest one's prediction); default: every one", min=1
     )
-    fusion: Literal["neighbours", "active"] = _setting(
+    combine: Literal["neighbours", "active"] = _setting(
         "neighbours",
         "group: how a view's stage is read at active stage k: neighbours (default, by measurement) asks whether part k+1 is placed of the cells "
         "k and k+1 together and whether part k came out of the cells k-1 and k; active: the active cell alone (thesis)",
@@ -116,10 +125,10 @@ class StageSettings:
         "as it is and mirrored left-right and the two probabilities are averaged (the models learn from mirrored inputs too; twice the "
         "inference); none: once, as it is (thesis)",
     )
-    onset: Literal["soft", "fit", "run"] = _setting(
+    onset: Literal["soft", "run"] = _setting(
         "soft",
         "offline dating of a confirmed transition: soft (default, by measurement) at the change point of the views' probabilities of the new "
-        "stage since the previous transition; fit: of the views' votes; run: at the first frame set of the stable run (thesis)",
+        "stage since the previous transition; run: at the first frame set of the stable run, as the live view sees it (thesis)",
     )
 
 
@@ -231,9 +240,6 @@ class Procedure:
 
 
 # --- TOML -> dataclasses ---------------------------------------------------------------------
-
-_MISSING = object()
-
 
 def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
@@ -380,12 +386,45 @@ def _apply_override(data: dict[str, Any], key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
+# Keys and values that were renamed: files that use the old spelling still load, with a warning.
+RENAMED_KEYS = {"settings.stages.fusion": "settings.stages.combine"}
+RENAMED_VALUES = {("settings.smoothing.method", "thesis"): "trailing-mean"}
+
+
+def _table(data: dict[str, Any], dotted: str) -> tuple[dict[str, Any] | None, str]:
+    """The table that holds ``dotted``'s last part (None where the path is absent), and that part."""
+    *parents, leaf = dotted.split(".")
+    node: Any = data
+    for part in parents:
+        node = node.get(part) if isinstance(node, dict) else None
+    return (node if isinstance(node, dict) else None), leaf
+
+
+def upgrade_renamed(data: dict[str, Any], path: Path) -> None:
+    """Rewrite renamed keys and values of parsed TOML in place to today's names, warning once for each."""
+    for old, new in RENAMED_KEYS.items():
+        table, leaf = _table(data, old)
+        if table is None or leaf not in table:
+            continue
+        new_leaf = new.rsplit(".", 1)[1]
+        if new_leaf in table:
+            raise ConfigError(path, f"{old} and {new} are both set: {old} is the old name of {new}; keep only {new}")
+        table[new_leaf] = table.pop(leaf)
+        log.warning("%s: %s is now called %s (the old name still loads; rename it in the file)", path, old, new)
+    for (key, old_value), new_value in RENAMED_VALUES.items():
+        table, leaf = _table(data, key)
+        if table is not None and table.get(leaf) == old_value:
+            table[leaf] = new_value
+            log.warning("%s: %s = %r is now called %r (the old value still loads; rename it in the file)", path, key, old_value, new_value)
+
+
 def procedure_from_dict(data: Mapping[str, Any], path: str | Path = "<procedure>", overrides: Sequence[str] = ()) -> Procedure:
     """Validate parsed TOML (plus ``KEY=VALUE`` overrides) into a :class:`Procedure`."""
     path = Path(path)
     merged = _deep_copy(dict(data))
     for text in overrides:
         _apply_override(merged, *parse_override(text))
+    upgrade_renamed(merged, path)
     proc = _build(Procedure, merged, "", path)
     if proc.schema_version != PROCEDURE_SCHEMA_VERSION:
         raise ConfigError(path, f"schema_version: expected {PROCEDURE_SCHEMA_VERSION}, got {proc.schema_version}")
@@ -440,43 +479,15 @@ def settings_table(obj: Any = None, prefix: str = "settings") -> list[tuple[str,
     return rows
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-    if isinstance(value, (tuple, list)):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {value!r} as TOML")
-
-
-def _toml_lines(obj: Any, prefix: str) -> list[str]:
-    scalars, tables, arrays = [], [], []
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        key = f"{prefix}.{f.name}" if prefix else f.name
-        if value is None:
-            continue
-        if dataclasses.is_dataclass(value):
-            tables.append((key, value))
-        elif isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
-            arrays.append((key, value))
-        else:
-            scalars.append(f"{f.name} = {_toml_value(value)}")
-    lines = list(scalars)
-    for key, items in arrays:
-        for item in items:
-            lines += ["", f"[[{key}]]", *_toml_lines(item, key)]
-    for key, table in tables:
-        sub = _toml_lines(table, key)
-        if sub and sub[0] and not sub[0].startswith("["):
-            lines += ["", f"[{key}]"]
-        lines += sub
-    return lines
+def _plain(obj: Any) -> Any:
+    """A procedure's dataclasses as TOML-ready dicts and lists (unset optional fields left out)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if getattr(obj, f.name) is not None}
+    if isinstance(obj, (tuple, list)):
+        return [_plain(v) for v in obj]
+    return obj
 
 
 def procedure_to_toml(proc: Procedure) -> str:
     """Write a procedure (with every setting, defaults included) as TOML text."""
-    return "\n".join(_toml_lines(proc, "")).strip() + "\n"
+    return tomli_w.dumps(_plain(proc))

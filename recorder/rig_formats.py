@@ -15,6 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import tomli_w
 
 from recorder.errors import CalibrationError
 from recorder.rig import Camera, Rig
@@ -23,9 +24,6 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
-
-FORMATS = ("anipose", "opencv", "dat")
-
 
 def rebase(cams: list[Camera], world: str) -> Rig:
     """A rig whose world frame is camera ``world``: every pose re-expressed relative to it."""
@@ -50,28 +48,22 @@ def _kind(name: str, rgbd: tuple[str, ...]) -> str:
 # --- aniposelib / Anipose TOML ----------------------------------------------------------------
 
 
-def _toml_num(v: float) -> str:
-    return repr(float(v))
-
-
 def rig_to_anipose(rig: Rig, unit_m: float = 0.001) -> str:
     """TOML in aniposelib's ``CameraGroup.dump`` layout: ``[cam_N]`` with name, size, matrix,
     distortions, rotation (Rodrigues vector, world to camera), translation (in file units)."""
-    lines = []
-    for i, c in enumerate(rig):
-        rvec = cv2.Rodrigues(c.R)[0].ravel()
-        lines += [
-            f"[cam_{i}]",
-            f'name = "{c.name}"',
-            f"size = [{c.width}, {c.height}]",
-            "matrix = [" + ", ".join("[" + ", ".join(_toml_num(v) for v in row) + "]" for row in c.K) + "]",
-            "distortions = [" + ", ".join(_toml_num(v) for v in c.dist) + "]",
-            "rotation = [" + ", ".join(_toml_num(v) for v in rvec) + "]",
-            "translation = [" + ", ".join(_toml_num(v / unit_m) for v in c.t) + "]",
-            "",
-        ]
-    lines += ["[metadata]", "adjusted = false", f'world_camera = "{rig.world_camera}"', f"unit_m = {_toml_num(unit_m)}", ""]
-    return "\n".join(lines)
+    data: dict = {
+        f"cam_{i}": {
+            "name": c.name,
+            "size": [c.width, c.height],
+            "matrix": np.asarray(c.K, float).tolist(),
+            "distortions": np.asarray(c.dist, float).tolist(),
+            "rotation": cv2.Rodrigues(c.R)[0].ravel().tolist(),
+            "translation": (np.asarray(c.t, float) / unit_m).tolist(),
+        }
+        for i, c in enumerate(rig)
+    }
+    data["metadata"] = {"adjusted": False, "world_camera": rig.world_camera, "unit_m": float(unit_m)}
+    return tomli_w.dumps(data)
 
 
 def rig_from_anipose(path: Path, unit_m: float = 0.001, world: str | None = None, rgbd: tuple[str, ...] = ("kinect",)) -> Rig:

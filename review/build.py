@@ -259,11 +259,6 @@ def run(ctx: StepContext) -> list[str]:
     return lines
 
 
-def open_and_write(session_path: Path, procedure: Procedure, out: Path) -> ReviewSummary:
-    """Write the recording of a session folder to ``out`` (``asmcheck review --save``)."""
-    return write_review(open_session(session_path), procedure, out)
-
-
 def _inputs(session: Session) -> list[Path]:
     a = session.analysis_dir
     outputs = [kp2d_step.OUTPUT, kp3d_step.OUTPUT, stages_step.OUTPUT, actions_step.OUTPUT, sync_step.OUTPUT, score_step.OUTPUT, verdict_step.OUTPUT]

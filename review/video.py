@@ -16,8 +16,6 @@ import av
 import cv2
 import numpy as np
 
-CODECS = ("h264", "jpeg")
-
 
 def encode_h264(frames: Iterable[np.ndarray], fps: float, width: int, height: int, crf: int = 30, preset: str = "veryfast") -> bytes:
     """Encode BGR uint8 ``(H, W, 3)`` frames into an MP4 (H.264, constant frame rate ``fps``).

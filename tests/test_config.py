@@ -3,6 +3,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import tomli_w
 import tomllib
 
 from recorder.config import (
@@ -44,34 +45,8 @@ def _write(tmp_path: Path, edit) -> Path:
     data = read_toml(default_procedure_path())
     edit(data)
     path = tmp_path / "proc.toml"
-    path.write_text(_dump(data))
+    path.write_text(tomli_w.dumps(data))
     return path
-
-
-def _dump(data: dict) -> str:
-    """Minimal TOML writer for the edited test dicts (tables of scalars, arrays of tables)."""
-    from recorder.config import _toml_value
-
-    def is_table_array(v: object) -> bool:
-        return isinstance(v, list) and bool(v) and isinstance(v[0], dict)
-
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict) and not is_table_array(v)]
-
-    def table(prefix: str, value: dict) -> None:
-        scal = [f"{k} = {_toml_value(v)}" for k, v in value.items() if not isinstance(v, dict)]
-        if scal:
-            lines.extend(["", f"[{prefix}]", *scal])
-        for k, v in value.items():
-            if isinstance(v, dict):
-                table(f"{prefix}.{k}", v)
-
-    for key, value in data.items():
-        if is_table_array(value):
-            for item in value:
-                lines.extend(["", f"[[{key}]]", *[f"{k} = {_toml_value(v)}" for k, v in item.items()]])
-        elif isinstance(value, dict):
-            table(key, value)
-    return "\n".join(lines) + "\n"
 
 
 @pytest.mark.parametrize(
@@ -112,3 +87,26 @@ def test_unreadable_procedure(tmp_path: Path) -> None:
     bad.write_text("name = [unclosed")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_procedure(bad)
+
+
+def test_renamed_keys_and_values_still_load_with_a_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    def old_names(d: dict) -> None:
+        d["settings"]["stages"]["fusion"] = d["settings"]["stages"].pop("combine")
+        d["settings"]["stages"]["fusion"] = "active"
+        d["settings"]["smoothing"]["method"] = "thesis"
+
+    path = _write(tmp_path, old_names)
+    with caplog.at_level("WARNING", logger="recorder.config"):
+        proc = load_procedure(path)
+    assert proc.settings.stages.combine == "active"
+    assert proc.settings.smoothing.method == "trailing-mean"
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("settings.stages.fusion is now called settings.stages.combine" in m for m in messages)
+    assert any("'thesis' is now called 'trailing-mean'" in m for m in messages)
+    assert "fusion" not in procedure_to_toml(proc).split("[settings.stages]")[1].split("[")[0]
+
+
+def test_old_and_new_name_together_are_refused(tmp_path: Path) -> None:
+    path = _write(tmp_path, lambda d: d["settings"]["stages"].update(fusion="active"))
+    with pytest.raises(ConfigError, match=r"settings\.stages\.fusion and settings\.stages\.combine are both set"):
+        load_procedure(path)

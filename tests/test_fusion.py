@@ -7,7 +7,7 @@ import pytest
 
 from analysis.hands.depth import sample_depth
 from analysis.hands.fusion import DISAGREE, OK, ONE_VIEW_DEPTH, REASONS, TOO_FEW, FusionOptions, fuse_points
-from analysis.hands.smoothing import gap_lengths, smooth, thesis_smooth
+from analysis.hands.smoothing import gap_lengths, smooth, trailing_mean
 from recorder.rig import default_rig, project
 
 RIG = default_rig()
@@ -106,7 +106,7 @@ def test_depth_lookup_is_robust() -> None:
 
 def test_thesis_filter_skips_invalid_and_shortens_at_start() -> None:
     x = np.array([1.0, 2.0, np.nan, 4.0, 5.0, 6.0])[:, None]
-    out = thesis_smooth(x, 3)[:, 0]
+    out = trailing_mean(x, 3)[:, 0]
     np.testing.assert_allclose(out, [1.0, 1.5, 1.5, 3.0, 4.5, 5.0])
 
 
@@ -122,7 +122,7 @@ def test_long_gaps_stay_nan_and_are_flagged() -> None:
     assert gap_lengths(np.isfinite(X[:, 0, 0]))[35] == 10
 
 
-@pytest.mark.parametrize("method", ["thesis", "savgol", "none"])
+@pytest.mark.parametrize("method", ["trailing-mean", "savgol", "none"])
 def test_smoothing_keeps_shape(method: str) -> None:
     X = np.random.default_rng(0).normal(size=(30, 21, 3))
     assert smooth(X, method, 5, 5)[0].shape == X.shape

@@ -1,6 +1,6 @@
 """Temporal smoothing of 3D keypoints (thesis 3.1.4) and a stronger alternative.
 
-- ``thesis``: the thesis's sliding mean over the last W frame sets, invalid frames skipped with
+- ``trailing-mean``: the thesis's sliding mean over the last W frame sets, invalid frames skipped with
   the denominator adjusted, a shorter window at the start, computed with running sums (the
   recursive update) in one array pass.
 - ``savgol``: a centred Savitzky-Golay filter (order 2, window 2W-1) over each valid run, short
@@ -31,7 +31,7 @@ def gap_lengths(valid: np.ndarray) -> np.ndarray:
     return out.reshape(valid.shape)
 
 
-def thesis_smooth(X: np.ndarray, window: int) -> np.ndarray:
+def trailing_mean(X: np.ndarray, window: int) -> np.ndarray:
     """Trailing mean over the last ``window`` frames, skipping NaN (``(T, ...)`` in, same out)."""
     valid = np.isfinite(X)
     S = np.cumsum(np.where(valid, X, 0.0), axis=0)
@@ -94,8 +94,8 @@ def smooth(X: np.ndarray, method: str, window: int, max_gap: int) -> tuple[np.nd
     long_gap = ~raw_valid & (gap_lengths(raw_valid) > max_gap)
     if method == "none":
         out = X.copy()
-    elif method == "thesis":
-        out = thesis_smooth(X, window)
+    elif method == "trailing-mean":
+        out = trailing_mean(X, window)
     elif method == "savgol":
         out = savgol_smooth(X, window, max_gap)
     else:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.similarity.features import Normalisation, batch_features, best_threshold, draw_pairs, pair_metrics, resample
+from analysis.similarity.features import THESIS_NORMALISATION, Normalisation, batch_features, best_threshold, draw_pairs, pair_metrics, resample
 from analysis.similarity.motion_data import Motion
 from recorder.errors import AsmcheckError
 
@@ -31,7 +31,7 @@ CONFIG = "model.json"
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Network and training settings (defaults: this project's, chosen by measurement; see THESIS_CONFIG)."""
+    """Network and training settings (defaults: asmcheck's, chosen by measurement; THESIS_CONFIG is the thesis's)."""
 
     d_model: int = 64
     heads: int = 4
@@ -49,7 +49,7 @@ class ModelConfig:
 
 THESIS_CONFIG = ModelConfig(
     d_model=128, heads=8, layers=2, ff=512, dropout=0.1, epochs=10, pairs_per_epoch=2048, batch=64, lr=1e-3, augment=False, class_weight=0.0,
-    normalisation=Normalisation(frame="wrist", scale=False, rotate=False, length="pad", frames=100),
+    normalisation=THESIS_NORMALISATION,
 )  # fmt: skip
 
 

@@ -1,4 +1,4 @@
-"""``asmcheck bench record``: can this machine record the station at full size without dropping frames?
+"""``asmcheck bench record``: can the computer that runs it record the station at full size without dropping frames?
 
 A one-second clip of the simulated station is rendered at full size (Kinect 1920x1080 colour and
 registered depth, two webcams at 1024x576), written as a session, decoded into memory and replayed
@@ -144,7 +144,7 @@ def record_lines(result: dict[str, Any]) -> list[str]:
             )
         if lost == 0 and best is None:
             best = r["variant"]
-    lines.append(f"summary: zero drops with: {best}" if best else "summary: every variant dropped or missed frames on this machine")
+    lines.append(f"summary: zero drops with: {best}" if best else "summary: every variant dropped or missed frames")
     return lines
 
 

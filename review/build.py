@@ -170,7 +170,7 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
         summary.skipped.append("actions (no stages)")
     if acts is not None:
         if template is None:
-            summary.skipped.append(f"template (none registered under {template_dir(procedure)}, or this session is it)")
+            summary.skipped.append(f"template (none registered under {template_dir(procedure)}, or the session is the template itself)")
         else:
             X, src = align_template(template, acts["actions"], T)
             log_template_hand(rec, X, frame, set_time)

@@ -47,7 +47,7 @@ def _listening(host: str, port: int) -> bool:
 
 @dataclass
 class LiveViewer:
-    """A viewer process this session started (``None`` process: an existing viewer was used)."""
+    """A viewer process started for the recording (``None`` process: an existing viewer was used)."""
 
     url: str
     process: subprocess.Popen | None = None
@@ -55,7 +55,7 @@ class LiveViewer:
     log: IO[bytes] | None = None
 
     def stop(self) -> None:
-        """Stop a viewer started here (an existing one is left alone)."""
+        """Stop the viewer if it was started for the recording (an existing one is left alone)."""
         if self.process is not None:
             stop_process(self.process)
         if self.log is not None:

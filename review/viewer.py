@@ -83,7 +83,7 @@ def open_native(path: Path) -> subprocess.Popen:
     """Open the recording in the native viewer (needs a display)."""
     check_rrd(path)
     if not has_display():
-        raise AsmcheckError(path, "no display here (DISPLAY / WAYLAND_DISPLAY unset): use --serve for the web viewer, or copy the file")
+        raise AsmcheckError(path, "no display (DISPLAY / WAYLAND_DISPLAY unset): use --serve for the web viewer, or copy the file")
     return subprocess.Popen([str(rerun_binary()), str(path)], env=viewer_env())
 
 

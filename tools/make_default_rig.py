@@ -8,12 +8,9 @@ looking at it from about 0.8 m. Intrinsics are of the order of a real rig (Azure
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from recorder.rig import Camera, Rig, look_at, save_rig
 

@@ -12,7 +12,7 @@
 #    model (sim:300, nothing rendered), then fine-tune it on the analysed sessions' actions;
 # 5. register a correct session as the template and calibrate the threshold on the fine-tuning
 #    sessions (`asmcheck eval score`), written to calibration.json beside the model.
-# Results vary slightly from run to run (thread scheduling in training); the README gives the
+# Results vary slightly from run to run (thread scheduling in training); docs/benchmarks.md gives the
 # figures of the shipped model.
 set -euo pipefail
 WORK=${1:?usage: make_demo_models.sh WORKDIR}

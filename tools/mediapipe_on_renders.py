@@ -1,4 +1,4 @@
-"""How well MediaPipe's hand landmarker sees the simulator's rendered hand (issue 3, item 8).
+"""How well MediaPipe's hand landmarker sees the simulator's rendered hand: a check of the simulator's realism.
 
     .venv/bin/python tools/mediapipe_on_renders.py SESSION [--confidence 0.5]
 
@@ -10,14 +10,10 @@ the true hand's box diagonal) over visible joints of found hands. Reports, sets 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 import mediapipe as mp
+import numpy as np
 from mediapipe.tasks.python import BaseOptions
 from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode
 

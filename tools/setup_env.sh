@@ -26,7 +26,7 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 
 pip() {
-  # This machine's pip configuration lists local wheel folders; silence its per-package notices.
+  # A pip configuration that lists absent local wheel folders prints a notice per package; silence it.
   "$VENV/bin/python" -m pip --disable-pip-version-check "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
 }
 

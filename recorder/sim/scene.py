@@ -30,7 +30,7 @@ def rot_z(angle: float) -> np.ndarray:
 
 # Table tops: linear RGB albedo and texture. Assembly stations usually work on an ESD mat (matte
 # blue-grey); the first simulator versions had a wood-coloured top, on which MediaPipe's palm
-# detector finds the skin-toned hand far less often (measured: README, "The station simulator").
+# detector finds the skin-toned hand far less often (measured: docs/simulator.md).
 TABLE_SURFACES = {"esd": ((0.22, 0.30, 0.36), ""), "wood": ((0.55, 0.42, 0.28), "wood")}
 
 

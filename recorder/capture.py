@@ -11,6 +11,9 @@ therefore costs frames, never the other streams. The session is written per the 
 (``recorder.session``): a SIGKILL loses at most what sat in the queues (``queue_s``) and the last
 frame being muxed. A source that fails mid-session is reported, its gap recorded, and the other
 streams go on; a source missing at start is an error before anything is written.
+
+The options are :mod:`recorder.record_options`, the writer thread :mod:`recorder.stream_writer`,
+the operator's keys at a terminal :mod:`recorder.terminal_keys`.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import shutil
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -30,83 +33,18 @@ import numpy as np
 
 from recorder.clock import ClockAligner, IntervalMonitor
 from recorder.config import Procedure
-from recorder.errors import AsmcheckError
 from recorder.guidance import Guide, Trigger
+from recorder.record_options import RecorderError, RecordOptions
 from recorder.rig import Rig
-from recorder.session import SessionWriter, StreamSpec, ensure_new_session_dir
-from recorder.sources import Frame, Source, SourceEnded, SourceError, SourceFailed, SourceTimeout
+from recorder.session import StreamSpec, ensure_new_session_dir
+from recorder.session_writer import SessionWriter
+from recorder.sources.base import Frame, Source, SourceEnded, SourceError, SourceFailed, SourceTimeout
+from recorder.stream_writer import StreamWriterThread
 
 logger = logging.getLogger(__name__)
 
 NS = 1_000_000_000
 MB = 1_000_000
-
-
-class RecorderError(AsmcheckError):
-    """Recording cannot start (no disk space, sources that do not match the rig)."""
-
-
-@dataclass(frozen=True)
-class RecordOptions:
-    """How to record.
-
-    Attributes
-    ----------
-    duration_s
-        Stop after this many seconds; ``None``: until stopped (key, signal, assembly complete).
-    segment_s
-        Seconds per video segment file.
-    queue_s
-        Depth of each writer queue in seconds of frames; also the most a SIGKILL can lose.
-    read_timeout_s
-        How long one source read may block.
-    stall_s
-        A source silent for this long is reported as stalled.
-    min_free_mb
-        Stop cleanly (status ``aborted``, reason ``disk low``) when free space falls below this.
-    disk_check_s
-        How often free space is checked.
-    tap_fps
-        How often observers (live view, live analysis, calibration capture) get the newest frame set.
-    stop_when_complete
-        With guidance, stop 1 s after "Assembly complete".
-    wait_for_start
-        Open the devices, then wait for the operator's start key (``"next"`` on
-        :attr:`Recorder.commands`) before the session is created; a stop before it writes nothing.
-    station
-        Free text naming the station, stored in ``session.json``.
-    mode
-        ``"assembly"`` or ``"calibration"``.
-    every
-        Stream name -> n: write only every n-th frame of that stream (e.g. ``{"kinect_depth": 2}``
-        records depth at half rate where a machine cannot encode it at full rate).
-    colour_quality
-        MJPEG quantiser of colour streams (2 best .. 31 smallest and fastest).
-    """
-
-    duration_s: float | None = None
-    segment_s: float = 1.0
-    queue_s: float = 0.5
-    read_timeout_s: float = 0.5
-    stall_s: float = 2.0
-    min_free_mb: float = 500.0
-    disk_check_s: float = 1.0
-    tap_fps: float = 5.0
-    stop_when_complete: bool = True
-    wait_for_start: bool = False
-    station: str = ""
-    mode: str = "assembly"
-    every: Mapping[str, int] = field(default_factory=dict)
-    colour_quality: int = 3
-
-    def __post_init__(self) -> None:
-        if any(int(n) < 1 for n in self.every.values()):
-            raise RecorderError(None, f"every: expected positive frame steps, got {dict(self.every)}")
-        if self.duration_s is not None and self.duration_s <= 0:
-            raise RecorderError(None, f"--duration {self.duration_s:g}: expected a positive number of seconds")
-        for name in ("segment_s", "queue_s", "read_timeout_s", "stall_s", "disk_check_s", "tap_fps"):
-            if getattr(self, name) <= 0:
-                raise RecorderError(None, f"{name} must be positive, got {getattr(self, name)}")
 
 
 class Observer(Protocol):
@@ -142,45 +80,6 @@ class StreamStats:
     failed: str | None = None
     seen: int = 0
     gap_events: int = 0
-
-
-class _Writer(threading.Thread):
-    """Drains one stream's queue into the session."""
-
-    def __init__(self, session: SessionWriter, name: str, maxsize: int, on_error: Callable[[str, BaseException], None]) -> None:
-        super().__init__(name=f"writer-{name}", daemon=True)
-        self.session = session
-        self.stream = name
-        self.queue: queue.Queue[tuple[np.ndarray, int, int | None] | None] = queue.Queue(maxsize=maxsize)
-        self.on_error = on_error
-        self.error: BaseException | None = None
-
-    def put(self, image: np.ndarray, host_ns: int, device_ns: int | None) -> bool:
-        """Queue one frame; False when the queue is full (the frame is dropped) or the writer died."""
-        if self.error is not None:
-            return False
-        try:
-            self.queue.put_nowait((image, host_ns, device_ns))
-        except queue.Full:
-            return False
-        return True
-
-    def run(self) -> None:
-        while True:
-            item = self.queue.get()
-            if item is None:
-                return
-            if self.error is not None:
-                continue
-            try:
-                self.session.write(self.stream, item[0], item[1], item[2])
-            except BaseException as exc:
-                self.error = exc
-                self.on_error(self.stream, exc)
-
-    def finish(self) -> None:
-        """Write what is queued, then stop."""
-        self.queue.put(None)
 
 
 class Recorder:
@@ -233,7 +132,7 @@ class Recorder:
         self.stop_event = threading.Event()
         self.stop_reason = ""
         self._session: SessionWriter | None = None
-        self._writers: dict[str, _Writer] = {}
+        self._writers: dict[str, StreamWriterThread] = {}
         self._stats: dict[str, StreamStats] = {}
         self._latest: dict[str, tuple[int, np.ndarray]] = {}
         self._aligners: dict[str, ClockAligner] = {}
@@ -448,7 +347,7 @@ class Recorder:
             for spec in specs:
                 device = next(s for s in self.sources if s.name == spec.camera).has_device_clock
                 self._stats[spec.name] = StreamStats(spec, IntervalMonitor(spec.period_ns, device_clock=device))
-                w = _Writer(session, spec.name, max(2, round(self.options.queue_s * spec.fps)), self._writer_error)
+                w = StreamWriterThread(session, spec.name, max(2, round(self.options.queue_s * spec.fps)), self._writer_error)
                 self._writers[spec.name] = w
                 w.start()
             self._started_ns = time.monotonic_ns()
@@ -557,23 +456,4 @@ class Recorder:
         return dict(self._stats)
 
 
-@dataclass
-class TerminalKeys:
-    """Turn lines typed at the terminal into recorder commands: Enter = next, ``q`` = stop."""
-
-    recorder: Recorder
-    lines: Any = None
-    thread: threading.Thread | None = field(default=None, init=False)
-
-    def start(self) -> None:
-        """Read lines in a background thread."""
-        self.thread = threading.Thread(target=self._read, name="keys", daemon=True)
-        self.thread.start()
-
-    def _read(self) -> None:
-        for line in self.lines:
-            self.recorder.commands.put("stop" if line.strip().lower() in ("q", "quit", "stop") else "next")
-        # End of input (no terminal): keys can no longer be read; recording goes on until a signal or the duration.
-
-
-__all__ = ["Observer", "RecordOptions", "Recorder", "RecorderError", "StreamStats", "TerminalKeys", "estimated_bytes_per_s"]
+__all__ = ["Observer", "Recorder", "StreamStats", "estimated_bytes_per_s"]

@@ -19,7 +19,8 @@ from recorder.config import Procedure, load_procedure
 from recorder.errors import AsmcheckError
 from recorder.rig import Rig, load_rig
 from recorder.rig_formats import rig_from_dat
-from recorder.session import SessionWriter, StreamSpec, ensure_new_session_dir
+from recorder.session import StreamSpec, ensure_new_session_dir
+from recorder.session_writer import SessionWriter
 
 logger = logging.getLogger(__name__)
 HOST_BASE_NS = 10**12

@@ -20,9 +20,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from recorder.capture import Recorder, RecordOptions
+from recorder.capture import Recorder
 from recorder.config import load_procedure
-from recorder.session import SessionWriter, StreamSpec, open_session
+from recorder.record_options import RecordOptions
+from recorder.session import StreamSpec, open_session
+from recorder.session_writer import SessionWriter
 
 logger = logging.getLogger(__name__)
 
@@ -75,7 +77,8 @@ def _cpu_s() -> float:
 
 def record_variant(clip: Path, out: Path, variant: Variant, duration_s: float) -> dict[str, Any]:
     """Record ``duration_s`` seconds from the looped clip with one variant's settings; figures per stream."""
-    from recorder.sources import ReplaySource, SimClock
+    from recorder.sources.replay import ReplaySource
+    from recorder.sources.sim import SimClock
 
     session = open_session(clip)
     clock = SimClock()

@@ -10,7 +10,8 @@ import pytest
 
 from recorder.config import load_procedure
 from recorder.rig import Camera, Rig, look_at
-from recorder.session import SessionWriter, StreamSpec
+from recorder.session import StreamSpec
+from recorder.session_writer import SessionWriter
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 from conftest import REPO, SHARED_DATA
 
-from analysis.calibration.chessboard import CalibSettings, Detection, calibrate_intrinsics, calibrate_rig, canonical_orientation, detect_corners
+from analysis.calibration.boards import CalibSettings, Detection, canonical_orientation, detect_corners
+from analysis.calibration.calibrate import calibrate_rig
+from analysis.calibration.intrinsics import calibrate_intrinsics
 from recorder.errors import CalibrationError
 from recorder.rig import default_rig, load_rig
 from recorder.rig_formats import rig_from_anipose, rig_from_dat, rig_from_opencv_yaml, rig_to_anipose, write_opencv_yaml
@@ -208,7 +210,8 @@ def test_reference_dat_import() -> None:
 def test_session_in_calibration_mode(simulated: Path, tmp_path: Path) -> None:
     """A SESSION whose cameras see the board in turn, then together, calibrates like the folder."""
     from recorder.config import load_procedure
-    from recorder.session import SessionWriter, StreamSpec
+    from recorder.session import StreamSpec
+    from recorder.session_writer import SessionWriter
 
     rig = load_rig(simulated / "true_rig.json")
     streams = [StreamSpec(c.name, "colour", c.name, c.width, c.height, 30.0, quality=2) for c in rig]

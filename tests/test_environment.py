@@ -22,7 +22,7 @@ def test_only_headless_opencv_is_installed() -> None:
 
 def test_recorder_import_pulls_no_heavy_packages() -> None:
     code = (
-        "import sys, recorder.session, recorder.rig, recorder.config, recorder.video;"
+        "import sys, recorder.session, recorder.session_writer, recorder.rig, recorder.config, recorder.video;"
         "heavy = [m for m in ('torch', 'ultralytics', 'mediapipe', 'rerun', 'analysis', 'review') if m in sys.modules];"
         "print(','.join(heavy))"
     )

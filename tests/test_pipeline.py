@@ -74,7 +74,7 @@ def test_empty_reference_stream_is_an_error(tmp_path: Path) -> None:
     from conftest import small_rig, small_streams
 
     from recorder.config import load_procedure
-    from recorder.session import SessionWriter
+    from recorder.session_writer import SessionWriter
 
     rig = small_rig()
     SessionWriter.create(tmp_path / "empty", rig, load_procedure(), small_streams(rig)).close()

@@ -18,13 +18,20 @@ import pytest
 from conftest import REPO, depth_frame, small_rig, write_session
 from device_fakes import KinectDevice, WebcamDevice, make_cv2, make_pyk4a
 
-from recorder.capture import Recorder, RecorderError, RecordOptions
+from recorder.capture import Recorder
 from recorder.clock import ClockAligner, IntervalMonitor
 from recorder.config import load_procedure
 from recorder.guidance import ASSEMBLY_COMPLETE, RECORDING_INITIATED, Guide, Trigger
+from recorder.record_options import RecorderError, RecordOptions
 from recorder.rig import Camera, Rig
-from recorder.session import SessionWriter, open_session
-from recorder.sources import KinectSource, ReplaySource, SimClock, SourceError, SourceTimeout, WebcamSource, build_sources
+from recorder.session import open_session
+from recorder.session_writer import SessionWriter
+from recorder.sources.base import SourceError, SourceTimeout
+from recorder.sources.build import build_sources
+from recorder.sources.kinect import KinectSource
+from recorder.sources.replay import ReplaySource
+from recorder.sources.sim import SimClock
+from recorder.sources.webcam import WebcamSource
 
 ASMCHECK = [sys.executable, "-m", "asmcheck"]
 NS = 1_000_000_000

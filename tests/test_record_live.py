@@ -13,11 +13,14 @@ import pytest
 from conftest import REPO, SHARED_DATA, needs_hand_model, small_rig
 
 from recorder.calibration_capture import CalibrationCapture, find_board
-from recorder.capture import Recorder, RecordOptions
+from recorder.capture import Recorder
 from recorder.config import load_procedure, procedure_from_dict, procedure_to_toml, read_toml
+from recorder.record_options import RecordOptions
 from recorder.rig import scaled_rig
-from recorder.session import SessionWriter, open_session
-from recorder.sources import ReplaySource, SimClock
+from recorder.session import open_session
+from recorder.session_writer import SessionWriter
+from recorder.sources.replay import ReplaySource
+from recorder.sources.sim import SimClock
 
 CLIP = SHARED_DATA / "hands" / "stereo_clip"
 

@@ -15,7 +15,8 @@ from conftest import REPO, colour_frame, depth_frame, small_rig, small_streams, 
 
 from recorder.config import load_procedure
 from recorder.errors import SessionError
-from recorder.session import SessionWriter, StreamSpec, open_session, read_timestamps, session_summary
+from recorder.session import StreamSpec, open_session, read_timestamps, session_summary
+from recorder.session_writer import SessionWriter
 
 
 def test_depth_round_trips_exactly(tmp_path: Path) -> None:

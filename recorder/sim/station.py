@@ -22,7 +22,8 @@ import numpy as np
 from recorder.config import Procedure, load_procedure
 from recorder.errors import AsmcheckError
 from recorder.rig import Rig, default_rig, project, scaled_rig
-from recorder.session import SessionWriter, StreamSpec, ensure_new_session_dir
+from recorder.session import StreamSpec, ensure_new_session_dir
+from recorder.session_writer import SessionWriter
 from recorder.sim.hand import hand_primitives
 from recorder.sim.motion import DEVIATIONS, OperatorStyle, Timeline, build_timeline, stage_of
 from recorder.sim.raycast import F32, Layer, ViewRenderer
@@ -239,7 +240,7 @@ def build_simulation(options: SimOptions, procedure: Procedure | None = None, ri
 
 class LiveSensor:
     """One simulated camera as a live sensor: its own noise bank and generator, so each camera
-    can run in its own thread (``recorder.sources.SimSource``).
+    can run in its own thread (``recorder.sources.sim.SimSource``).
 
     Parameters
     ----------

@@ -122,7 +122,7 @@ _CHILD = textwrap.dedent(
     sys.path.insert(0, {tests!r})
     from conftest import small_rig, small_streams, colour_frame, depth_frame
     from recorder.config import load_procedure
-    from recorder.session import SessionWriter
+    from recorder.session_writer import SessionWriter
     rig = small_rig()
     streams = small_streams(rig)
     writer = SessionWriter.create({path!r}, rig, load_procedure(), streams, segment_s=0.5)

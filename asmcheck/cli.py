@@ -232,12 +232,14 @@ def record(
     """
     import signal
 
-    from recorder.capture import Recorder, RecordOptions, TerminalKeys
+    from recorder.capture import Recorder
     from recorder.config import load_procedure
+    from recorder.record_options import RecordOptions
     from recorder.rig import default_rig, load_rig
     from recorder.session import ensure_new_session_dir, open_session, session_summary
     from recorder.sim.station import SimOptions
-    from recorder.sources import build_sources
+    from recorder.sources.build import build_sources
+    from recorder.terminal_keys import TerminalKeys
 
     ensure_new_session_dir(session)
     guided = not no_guidance and not calibration
@@ -655,7 +657,10 @@ def calibrate_run(
     import json
 
     import calib_data
-    from analysis.calibration.chessboard import CalibSettings, calibrate_rig, intrinsics_to_dict, load_initial_intrinsics, report_lines
+    from analysis.calibration.boards import CalibSettings
+    from analysis.calibration.calibrate import calibrate_rig
+    from analysis.calibration.intrinsics_file import intrinsics_to_dict, load_initial_intrinsics
+    from analysis.calibration.report import report_lines
     from recorder.rig import save_rig
     from recorder.sim.calibration import parse_pattern
 

@@ -22,7 +22,7 @@ def test_only_headless_opencv_is_installed() -> None:
 
 def test_recorder_import_pulls_no_heavy_packages() -> None:
     code = (
-        "import sys, recorder.session, recorder.rig, recorder.config, recorder.video;"
+        "import sys, recorder.session, recorder.rig, recorder.config, recorder.video, recorder.sim.truth;"
         "heavy = [m for m in ('torch', 'ultralytics', 'mediapipe', 'rerun', 'analysis', 'review') if m in sys.modules];"
         "print(','.join(heavy))"
     )
@@ -36,24 +36,67 @@ def test_cli_help_pulls_no_heavy_packages() -> None:
     assert out.stdout.strip() == ""
 
 
-ALLOWED = {
-    "recorder": {"recorder", "calib_data"},
-    "analysis": {"recorder", "analysis", "calib_data"},
-    "review": {"recorder", "analysis", "review", "calib_data"},
+# Each unit of the code and its rank: a module imports only its own unit and units of a lower rank, so the
+# units form a strict order (units of one rank do not import each other). A module belongs to the
+# longest unit name that prefixes its own.
+RANKS = {
+    "calib_data": 0,
+    "recorder": 1,
+    "analysis.pipeline.context": 2,
+    "analysis.pipeline.sync": 3,
+    "analysis.calibration": 4,
+    "analysis.hands": 4,
+    "analysis.stages": 5,
+    "analysis.similarity": 5,
+    "analysis.verdict": 6,
+    "analysis.pipeline.runner": 7,
+    "analysis.pipeline.live_analysis": 7,
+    "analysis.pipeline.batch": 8,
+    "analysis.pipeline.pipeline_bench": 8,
+    "review": 9,
+    "asmcheck": 10,
 }
 
 
-@pytest.mark.parametrize("package", sorted(ALLOWED))
+def unit_of(module: str) -> str | None:
+    """The unit of RANKS a dotted module name belongs to (``None``: none, e.g. the bare ``analysis`` package)."""
+    units = [u for u in RANKS if module == u or module.startswith(u + ".")]
+    return max(units, key=len) if units else None
+
+
+def imported_modules(node: ast.AST) -> list[str]:
+    """The modules an import statement reads: ``from a.b import c`` reads ``a.b.c`` where that is a module, else ``a.b``."""
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names]
+    if not (isinstance(node, ast.ImportFrom) and node.module and node.level == 0):
+        return []
+    out = []
+    for a in node.names:
+        sub = REPO.joinpath(*f"{node.module}.{a.name}".split("."))
+        out.append(f"{node.module}.{a.name}" if sub.with_suffix(".py").is_file() or (sub / "__init__.py").is_file() else node.module)
+    return out
+
+
+def upward_imports(path, module: str) -> list[str]:
+    """``"<file> imports <module>"`` for every import of ``path`` (the source of ``module``) that breaks the order of RANKS."""
+    ours = {u.split(".")[0] for u in RANKS}
+    own = unit_of(module)
+    rank = -1 if own is None else RANKS[own]  # a module of no unit (a bare package) may import nothing of ours
+    bad = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        for name in imported_modules(node):
+            if name.split(".")[0] not in ours:
+                continue
+            unit = unit_of(name)
+            if unit is None or (unit != own and RANKS[unit] >= rank):
+                bad.append(f"{path.relative_to(REPO)} imports {name}")
+    return bad
+
+
+@pytest.mark.parametrize("package", sorted({u.split(".")[0] for u in RANKS}))
 def test_nothing_imports_upward(package: str) -> None:
-    ours = {"recorder", "analysis", "review", "asmcheck", "calib_data"}
+    bad = []
     for path in (REPO / package).rglob("*.py"):
-        tree = ast.parse(path.read_text(), filename=str(path))
-        for node in ast.walk(tree):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module]
-            for name in names:
-                top = name.split(".")[0]
-                assert top not in ours or top in ALLOWED[package], f"{path.relative_to(REPO)} imports {name}"
+        module = ".".join(path.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__")
+        bad += upward_imports(path, module)
+    assert bad == []

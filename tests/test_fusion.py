@@ -181,7 +181,7 @@ def test_bone_prior_keeps_an_exact_hand_and_steadies_a_noisy_one(sim_hand, monke
 
 
 def test_fusion_benchmark_on_a_small_simulated_session(tmp_path) -> None:
-    from analysis.pipeline.pipeline_bench import accuracy_table, fusion_lines, prepare, speed
+    from analysis.hands.fusion_bench import accuracy_table, fusion_lines, prepare, speed
     from recorder.sim.station import SimOptions, simulate_session
 
     path = simulate_session(tmp_path / "s", SimOptions(seed=5, operator=1, scale=0.25, fps=3.0, duration_s=15.0)).path

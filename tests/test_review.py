@@ -23,7 +23,7 @@ pytestmark = needs_hand_model
 def analysed(tmp_path_factory) -> Path:
     """A small simulated session analysed by every step, the review included (tiny stage model)."""
     from analysis.pipeline.runner import STEPS, run_pipeline
-    from analysis.stages.models import train_stage_models
+    from analysis.stages.training import train_stage_models
     from recorder.config import load_procedure
     from recorder.sim.station import SimOptions, simulate_session
     from review.build import STEP

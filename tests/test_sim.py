@@ -12,7 +12,8 @@ from recorder.rig import project
 from recorder.session import open_session
 from recorder.sim.hand import HAND_ID
 from recorder.sim.motion import DEVIATIONS
-from recorder.sim.station import SimOptions, build_simulation, depth_mm_clean, depth_sigma_mm, load_truth, simulate_session
+from recorder.sim.station import SimOptions, build_simulation, depth_mm_clean, depth_sigma_mm, simulate_session
+from recorder.sim.truth import load_truth, truth_dir
 
 FAST = {"scale": 0.1, "fps": 6.0}
 
@@ -106,11 +107,11 @@ def test_same_seed_same_truth_other_seed_differs(tmp_path) -> None:
     a = simulate_session(tmp_path / "a", opts).path
     b = simulate_session(tmp_path / "b", opts).path
     c = simulate_session(tmp_path / "c", SimOptions(seed=6, scale=0.08, fps=3.0)).path
-    files = sorted(p.name for p in (a / "ground_truth").iterdir())
+    files = sorted(p.name for p in truth_dir(a).iterdir())
     assert len(files) > 20
-    _match, mismatch, errors = filecmp.cmpfiles(a / "ground_truth", b / "ground_truth", files, shallow=False)
+    _match, mismatch, errors = filecmp.cmpfiles(truth_dir(a), truth_dir(b), files, shallow=False)
     assert mismatch == [] and errors == []
-    _, differ, _ = filecmp.cmpfiles(a / "ground_truth", c / "ground_truth", files, shallow=False)
+    _, differ, _ = filecmp.cmpfiles(truth_dir(a), truth_dir(c), files, shallow=False)
     assert "truth.json" in differ and "kinect.joints2d.npy" in differ
     assert not np.array_equal(open_session(a).read_frame("left", 3), open_session(c).read_frame("left", 3))
 
@@ -214,13 +215,13 @@ def test_calibration_renders_match_their_truth(tmp_path) -> None:
 
 def test_truth_deviations_reads_only_the_truth_json(tmp_path: Path) -> None:
     from recorder.errors import AsmcheckError
-    from recorder.sim.station import truth_deviations, wrong_motion_actions
+    from recorder.sim.truth import truth_deviations, truth_path, wrong_motion_actions
 
     assert truth_deviations(tmp_path) == [] and wrong_motion_actions(tmp_path) == set()  # a real recording
-    gt = tmp_path / "ground_truth"
-    gt.mkdir()
-    (gt / "truth.json").write_text('{"deviations": [{"mode": "wrong-motion", "action": 3}, {"mode": "rework", "action": 2}]}')
+    path = truth_path(tmp_path)
+    path.parent.mkdir()
+    path.write_text('{"deviations": [{"mode": "wrong-motion", "action": 3}, {"mode": "rework", "action": 2}]}')
     assert wrong_motion_actions(tmp_path) == {3} and len(truth_deviations(tmp_path)) == 2
-    (gt / "truth.json").write_text('{"deviations": [')
+    path.write_text('{"deviations": [')
     with pytest.raises(AsmcheckError, match=r"truth\.json: corrupt JSON"):
         truth_deviations(tmp_path)

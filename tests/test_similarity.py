@@ -155,7 +155,8 @@ def test_train_and_eval_similarity_commands(tmp_path: Path) -> None:
 
 def test_simulated_motions_follow_the_simulator_truth() -> None:
     """sim:N motions: one per executed action, cut around grasp..release, noisy, wrong-motion actions labelled apart."""
-    from analysis.similarity.motion_data import SimulatedNoise, load_data, parse_data_spec, simulated_motions
+    from analysis.similarity.motion_data import SimulatedNoise, simulated_motions
+    from analysis.verdict.motion_sources import load_data, parse_data_spec
     from recorder.config import load_procedure
     from recorder.sim.motion import OperatorStyle, action_windows, build_timeline, hand_joints
     from recorder.sim.scene import Station

@@ -14,14 +14,18 @@ import numpy as np
 import pytest
 from conftest import HAVE_HAND_MODEL, REPO
 
-from analysis.stages.models import LABELS_FILE, StageModels, cell_items, cells, crop, fixture_roi, session_samples, stage_strides, train_stage_models
+from analysis.stages.datasets import cell_items, crop, fixture_roi
+from analysis.stages.labels import LABELS_FILE, session_samples, stage_strides
+from analysis.stages.models import StageModels, cells
+from analysis.stages.training import train_stage_models
 from recorder.config import load_procedure
 from recorder.errors import AsmcheckError
 from recorder.rig import default_rig, project
+from recorder.sim.truth import TRUTH_DIR, stage_per_frame
 
 
 def sequence_lookup(seq: np.ma.MaskedArray):
-    """``consensus_at(k, t)`` for :func:`analysis.stages.step.run_state_machine` over one precomputed ``(T,)`` consensus."""
+    """``consensus_at(k, t)`` for :func:`analysis.stages.timeline.run_state_machine` over one precomputed ``(T,)`` consensus."""
     return lambda k, t: None if np.ma.getmaskarray(seq)[t] else int(np.ma.getdata(seq)[t])
 
 
@@ -57,7 +61,7 @@ def test_short_stages_are_sampled_more_densely() -> None:
 def test_dense_and_even_sampling_of_a_session(tiny_sessions) -> None:
     even = session_samples(tiny_sessions[0], 3, 6)
     dense = session_samples(tiny_sessions[0], 3, 6, "dense")
-    truth = np.load(tiny_sessions[0] / "ground_truth" / "kinect.stage.npy")
+    truth = stage_per_frame(tiny_sessions[0], "kinect")
     assert [s.frame for s in even if s.view == "kinect"] == [i for i in range(0, len(truth), 3) if truth[i] > 0]
     steps = stage_strides(truth, 3)
     for stage, step in steps.items():
@@ -126,7 +130,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64, stride=2, batch=16, group_init=True, cell_epochs=1, cell_images="all"
     )
     assert set(manifest["cells"]) == {"1", "2", "3", "4", "5", "6"} and manifest["cells"]["3"]["classes"] == [2, 3, 4]
-    from analysis.stages.models import ultralytics_config_dir
+    from analysis.stages.ultralytics_env import ultralytics_config_dir
 
     assert os.environ["YOLO_CONFIG_DIR"] == str(ultralytics_config_dir()) and ultralytics_config_dir().is_dir()  # not in the removed temp dir
     assert manifest["sampling"] == {"stride": 2, "short_stages": "even"}
@@ -140,7 +144,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     # the lazy inference (only the cells around the active stage run, in chunks) reads what the models give on every input
     from analysis.pipeline.sync import match_frame_sets
     from analysis.stages.evaluation import evaluate_session
-    from analysis.stages.step import infer, prepare_views, read_stage, window_cells
+    from analysis.stages.inference import infer, prepare_views, read_stage, window_cells
     from recorder.session import open_session
 
     session = open_session(tiny_sessions[1])
@@ -202,13 +206,13 @@ def test_cells_start_from_the_base_models_weights() -> None:
     import torch
     from ultralytics.nn.tasks import ClassificationModel
 
-    from analysis.stages.models import _start_from
+    from analysis.stages.ultralytics_env import start_from
 
     base = ClassificationModel("yolov8n-cls.yaml", nc=6, verbose=False)
     cell = ClassificationModel("yolov8n-cls.yaml", nc=3, verbose=False)
     ema = ClassificationModel("yolov8n-cls.yaml", nc=3, verbose=False)
     cell.names = ema.names = {0: "stage3", 1: "stage4", 2: "stage5"}  # ultralytics names the classes after the dataset's folders
-    _start_from(base.state_dict(), [1, 2, 3, 4, 5, 6])(SimpleNamespace(model=cell, ema=SimpleNamespace(ema=ema)))
+    start_from(base.state_dict(), [1, 2, 3, 4, 5, 6])(SimpleNamespace(model=cell, ema=SimpleNamespace(ema=ema)))
     b, c, e = base.state_dict(), cell.state_dict(), ema.state_dict()
     same = [k for k in c if c[k].shape == b[k].shape]
     assert len(same) == len(c) - 2  # all but the class layer's weight and bias
@@ -222,7 +226,7 @@ def test_cells_start_from_the_base_models_weights() -> None:
 
 
 def test_consensus_and_state_machine() -> None:
-    from analysis.stages.step import consensus, run_state_machine
+    from analysis.stages.timeline import consensus, run_state_machine
 
     pred = np.ma.array([[1, 2, 2, 2], [1, 2, 3, 2], [1, 2, 2, 2]], mask=[[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]])
     assert consensus(pred, "all").tolist() == [1, 2, None, None]
@@ -240,7 +244,7 @@ def test_consensus_and_state_machine() -> None:
 
 
 def test_the_mean_consensus_lets_a_confident_view_outweigh_two_hesitant_ones() -> None:
-    from analysis.stages.step import views_consensus
+    from analysis.stages.inference import views_consensus
 
     # active stage 2 of a group (cells 1, 2, 3); three views at two frame sets
     p = np.zeros((3, 2, 6))
@@ -260,7 +264,7 @@ def test_the_mean_consensus_lets_a_confident_view_outweigh_two_hesitant_ones() -
 
 
 def test_a_tolerated_frame_set_neither_breaks_nor_counts() -> None:
-    from analysis.stages.step import run_state_machine
+    from analysis.stages.timeline import run_state_machine
 
     one = np.ma.array([1] * 5 + [2] * 6 + [0] + [2] * 4 + [1] * 3, mask=[False] * 11 + [True] + [False] * 7)  # one frame set without consensus
     central = np.ma.array([1] * 5 + [2] * 6 + [1] + [2] * 4 + [1] * 3)  # one of the active stage
@@ -278,7 +282,7 @@ def test_a_tolerated_frame_set_neither_breaks_nor_counts() -> None:
 
 
 def test_training_defaults_depend_on_the_mode() -> None:
-    from analysis.stages.models import training_defaults
+    from analysis.stages.training import training_defaults
 
     assert training_defaults("group", None, None) == (8, "all")
     assert training_defaults("group", None, None, from_single=True) == (10, "all")  # the single model the cells start from
@@ -291,7 +295,7 @@ def test_training_defaults_depend_on_the_mode() -> None:
 
 
 def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
-    from analysis.stages.step import neighbour_vote
+    from analysis.stages.inference import neighbour_vote
 
     def probs(**by_stage: float) -> np.ndarray:
         p = np.zeros(6)
@@ -321,7 +325,7 @@ def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
 
 
 def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
-    from analysis.stages.step import consensus, redate_onsets, run_state_machine, vote_evidence
+    from analysis.stages.timeline import consensus, redate_onsets, run_state_machine, vote_evidence
 
     # three views; stage 2 from frame set 20, but one view lags and at 23-24 two views flicker back to 1
     votes = np.ones((3, 60), np.int64)
@@ -357,7 +361,7 @@ def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
 
 
 class _TableModels:
-    """Stands in for :class:`StageModels` in :class:`analysis.stages.step.LazyCells`: ``scores`` looks the
+    """Stands in for :class:`StageModels` in :class:`analysis.stages.inference.LazyCells`: ``scores`` looks the
     per-stage probabilities up in a table; an input image is its ``(view, frame set)`` index, so it
     has no mirror image (``settings.stages.tta = "none"``)."""
 
@@ -371,7 +375,7 @@ class _TableModels:
 
 
 def test_soft_onsets_weigh_the_views_probabilities() -> None:
-    from analysis.stages.step import infer, toward
+    from analysis.stages.inference import infer, toward
     from recorder.config import StageSettings
 
     # one model, three views; stage 1 (at 14-15 with 0.3 for stage 3), at 16-19 every view's best guess
@@ -401,7 +405,7 @@ def test_soft_onsets_weigh_the_views_probabilities() -> None:
 
 
 def test_frame_sets_between_samples_take_the_nearest() -> None:
-    from analysis.stages.step import nearest_sample
+    from analysis.stages.timeline import nearest_sample
 
     chosen = np.arange(0, 11, 3)  # the models ran on 0, 3, 6, 9
     assert chosen[nearest_sample(chosen, 11)].tolist() == [0, 0, 3, 3, 3, 6, 6, 6, 9, 9, 9]
@@ -444,8 +448,8 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
 
 
 def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path) -> None:
+    from analysis.stages.datasets import letterbox
     from analysis.stages.evaluation import evaluate_session, summarise
-    from analysis.stages.models import letterbox
     from recorder.session import open_session
 
     proc = load_procedure()
@@ -474,7 +478,7 @@ def test_labels_from_an_engineers_csv(tiny_sessions, tmp_path: Path) -> None:
     import shutil
 
     session = tmp_path / "labelled"
-    shutil.copytree(tiny_sessions[0], session, ignore=shutil.ignore_patterns("ground_truth", "analysis"))
+    shutil.copytree(tiny_sessions[0], session, ignore=shutil.ignore_patterns(TRUTH_DIR, "analysis"))
     with pytest.raises(AsmcheckError, match="has no stage labels"):
         session_samples(session, 1, 6)
     (session / LABELS_FILE).write_text("start_s,end_s,stage\n0,2.0,1\n2.0,4.0,2\n", encoding="utf-8")

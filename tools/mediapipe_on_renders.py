@@ -23,7 +23,7 @@ from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions,
 
 from analysis.hands.hand_model import resolve
 from recorder.session import open_session
-from recorder.sim.station import load_truth
+from recorder.sim.truth import load_truth
 
 
 def main() -> None:

@@ -21,7 +21,8 @@ import numpy as np
 from analysis.hands.fusion import fuse_points
 from analysis.hands.hand_model import resolve
 from analysis.hands.keypoints2d import landmarker_options
-from analysis.stages.step import StageFilter, views_consensus, window_cells
+from analysis.stages.inference import views_consensus, window_cells
+from analysis.stages.timeline import StageFilter
 from analysis.verdict.actions import PALM, in_area
 from recorder.config import Procedure
 from recorder.guidance import Trigger

@@ -1,4 +1,4 @@
-"""Hand-motion sequences for the similarity model: FPHA files and analysed sessions' actions.
+"""Hand-motion sequences for the similarity model: FPHA files and the simulator's motion model.
 
 A :class:`Motion` is one action performed once: ``(T, 21, 3)`` metres in MediaPipe's joint order,
 with its action label and who performed it. FPHA (Garcia-Hernando et al., CVPR 2018) stores
@@ -110,26 +110,6 @@ def load_fpha(root: Path, subjects: list[str] | None = None) -> list[Motion]:
     return out
 
 
-def parse_data_spec(spec: str) -> tuple[str, str]:
-    """``fpha:DIR``, ``sessions:DIR`` or ``sim:N`` -> (kind, the folder or the count)."""
-    kind, sep, value = spec.partition(":")
-    if not sep or kind not in ("fpha", "sessions", "sim") or not value:
-        raise AsmcheckError(None, f"--data {spec!r}: expected fpha:DIR, sessions:DIR or sim:N")
-    if kind == "sim" and not (value.isdigit() and int(value) >= 2):
-        raise AsmcheckError(None, f"--data {spec!r}: sim:N takes a number of simulated sessions, at least 2")
-    return kind, value
-
-
-def load_data(spec: str) -> list[Motion]:
-    """The motions of one ``--data`` spec (see :func:`parse_data_spec`)."""
-    kind, value = parse_data_spec(spec)
-    if kind == "fpha":
-        return load_fpha(Path(value))
-    if kind == "sessions":
-        return load_sessions(Path(value))
-    return simulated_motions(int(value))
-
-
 @dataclass(frozen=True)
 class SimulatedNoise:
     """How simulated true motions are made to look like fused MediaPipe keypoints of rendered sessions.
@@ -201,7 +181,7 @@ def simulated_motions(
 
     Session ``i`` has operator ``i`` (hand shape, speed, style) and, with probability
     ``wrong_share``, one action done with the wrong motion (labelled ``<id>-wrong-motion``, as
-    :func:`load_sessions` does). Each action is cut as the analysis cuts it (with jitter), sampled at
+    :func:`analysis.verdict.motion_sources.load_sessions` does). Each action is cut as the analysis cuts it (with jitter), sampled at
     ``fps`` and perturbed by ``noise`` (default :class:`SimulatedNoise`; gaps are NaN frames, as
     :func:`fused_span` keeps them); labels are the action ids, subjects the session names.
     """
@@ -228,21 +208,6 @@ def simulated_motions(
     return out
 
 
-def session_actions(session_path: Path) -> list[Motion]:
-    """The actions of an analysed session (``analysis/keypoints3d.parquet`` + ``analysis/actions.json``), right hand."""
-    from analysis.hands.keypoints3d import OUTPUT, read_keypoints3d
-    from analysis.verdict import actions as actions_step
-
-    session_path = Path(session_path)
-    acts = actions_step.read_actions(session_path)
-    X = read_keypoints3d(session_path / "analysis" / OUTPUT)["X"]
-    return [
-        Motion(X[act["start_set"] : act["end_set"] + 1], str(act["action"]), session_path.name, f"{session_path}#action{act['action']}")
-        for act in acts.get("actions", [])
-        if act["end_set"] > act["start_set"]
-    ]
-
-
 def fused_span(joints: np.ndarray) -> np.ndarray:
     """``(T, 21, 3)`` joints from the first to the last frame in which every joint was fused.
 
@@ -257,30 +222,3 @@ def fused_span(joints: np.ndarray) -> np.ndarray:
 def fused_count(joints: np.ndarray) -> int:
     """Frames of ``(T, 21, 3)`` joints in which every joint was fused."""
     return int(np.all(np.isfinite(joints), axis=(1, 2)).sum())
-
-
-def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
-    """Actions of every analysed SESSION under ``root`` (``root`` itself or its subfolders), for training.
-
-    The label is the action id; an action the simulator's truth marks as done with the wrong motion
-    is labelled ``<id>-wrong-motion``, a different class, so that it pairs as *different* with the
-    correct executions. Each action runs from its first to its last frame with a fused hand
-    (:func:`fused_span`); actions with fewer than ``min_frames`` fused frames are skipped.
-    """
-    from recorder.sim.station import wrong_motion_actions
-
-    root = Path(root)
-    folders = [root] if (root / "analysis" / "actions.json").exists() else sorted(p for p in root.iterdir() if (p / "analysis" / "actions.json").exists())
-    if not folders:
-        raise AsmcheckError(root, "no analysed sessions here (SESSION/analysis/actions.json)")
-    out = []
-    for folder in folders:
-        wrong = {str(a) for a in wrong_motion_actions(folder)}
-        for m in session_actions(folder):
-            joints = fused_span(m.joints)
-            if fused_count(joints) < min_frames:
-                logger.warning("%s: action %s has %d fused frames, skipped", folder, m.action, fused_count(joints))
-                continue
-            label = f"{m.action}-wrong-motion" if m.action in wrong else m.action
-            out.append(Motion(joints, label, m.subject, m.source))
-    return out

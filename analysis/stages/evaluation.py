@@ -20,11 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from analysis.pipeline.sync import match_frame_sets
+from analysis.stages.inference import infer, prepare_views
 from analysis.stages.models import StageModels
-from analysis.stages.step import infer, prepare_views
 from recorder.arrays import check_shape
 from recorder.config import Procedure, StageSettings
 from recorder.session import open_session
+from recorder.sim.truth import load_truth
 
 DETECT_WINDOW = 15  # a true transition counts as detected by a transition to its stage dated within this many frame sets
 
@@ -42,9 +43,7 @@ class SessionEval:
 
 
 def evaluate_session(models: StageModels, session_path: Path, procedure: Procedure, settings: StageSettings) -> SessionEval:
-    """One held-out session through the stages step's own inference (:func:`analysis.stages.step.infer`)."""
-    from recorder.sim.station import load_truth
-
+    """One held-out session through the stages step's own inference (:func:`analysis.stages.inference.infer`)."""
     session = open_session(session_path)
     truth_all = load_truth(session_path)
     views = [n for n, i in session.streams.items() if i.spec.kind == "colour"]

@@ -26,6 +26,7 @@ from analysis.verdict import actions as actions_step
 from analysis.verdict.templates import Template, load_template
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
+from recorder.sim.truth import wrong_motion_actions
 
 logger = logging.getLogger(__name__)
 
@@ -142,7 +143,6 @@ def calibrate_threshold(session_paths: list[Path], procedure: Procedure, templat
     the per-action rows. Actions with too little hand data are listed and left out.
     """
     from analysis.similarity.features import best_threshold, pair_metrics
-    from recorder.sim.station import wrong_motion_actions
 
     rows = []
     for path in session_paths:

@@ -27,6 +27,7 @@ from recorder.sim.hand import hand_primitives
 from recorder.sim.motion import DEVIATIONS, OperatorStyle, Timeline, build_timeline, stage_of
 from recorder.sim.raycast import F32, Layer, ViewRenderer
 from recorder.sim.scene import PART_ID0, TABLE_SURFACES, Station
+from recorder.sim.truth import ARRAYS, array_path, truth_dir, truth_path
 
 logger = logging.getLogger(__name__)
 
@@ -281,7 +282,7 @@ def simulate_session(
     rig: Rig | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> SimResult:
-    """Render a simulated session into ``out`` (a new SESSION folder) with ``ground_truth/``."""
+    """Render a simulated session into ``out`` (a new SESSION folder) with ``ground_truth/`` (:mod:`recorder.sim.truth`)."""
     out = Path(out)
     ensure_new_session_dir(out)
     sim = build_simulation(options, procedure, rig)
@@ -371,18 +372,17 @@ def _segments_truth(timeline: Timeline, start_ns: int, kinect_times: np.ndarray)
 
 
 def _write_truth(out: Path, options: SimOptions, procedure: Procedure, rig: Rig, timeline: Timeline, times, rows, start_ns, device_offset_ns, phases) -> dict:
-    gt = out / "ground_truth"
-    gt.mkdir()
+    truth_dir(out).mkdir()
     world = rig.world_camera
     for name, r in rows.items():
-        np.save(gt / f"{name}.time_ns.npy", times[name])
-        np.save(gt / f"{name}.joints3d.npy", np.array(r["joints3d"], np.float64).reshape(-1, 21, 3))
-        np.save(gt / f"{name}.joints2d.npy", np.array(r["joints2d"], np.float64).reshape(-1, 21, 2))
-        np.save(gt / f"{name}.visible.npy", np.array(r["visible"], bool).reshape(-1, 21))
-        np.save(gt / f"{name}.bbox.npy", np.array(r["bbox"], np.float64).reshape(-1, 4))
-        np.save(gt / f"{name}.stage.npy", np.array(r["stage"], np.int16))
-        np.save(gt / f"{name}.parts.npy", np.array(r["parts"], np.uint8))
-        np.save(gt / f"{name}.action.npy", np.array(r["action"], np.int16))
+        np.save(array_path(out, name, "time_ns"), times[name])
+        np.save(array_path(out, name, "joints3d"), np.array(r["joints3d"], np.float64).reshape(-1, 21, 3))
+        np.save(array_path(out, name, "joints2d"), np.array(r["joints2d"], np.float64).reshape(-1, 21, 2))
+        np.save(array_path(out, name, "visible"), np.array(r["visible"], bool).reshape(-1, 21))
+        np.save(array_path(out, name, "bbox"), np.array(r["bbox"], np.float64).reshape(-1, 4))
+        np.save(array_path(out, name, "stage"), np.array(r["stage"], np.int16))
+        np.save(array_path(out, name, "parts"), np.array(r["parts"], np.uint8))
+        np.save(array_path(out, name, "action"), np.array(r["action"], np.int16))
     stages = np.array(rows[world]["stage"])
     change = np.flatnonzero(np.diff(stages)) + 1
     style = timeline.style
@@ -404,38 +404,7 @@ def _write_truth(out: Path, options: SimOptions, procedure: Procedure, rig: Rig,
             "skin_rgb": [round(c, 4) for c in style.shape.skin],
         },
         "clock": {"start_host_ns": start_ns, "kinect_device_offset_ns": device_offset_ns, "kinect_drift_ppm": options.kinect_drift_ppm, "phase_ns": phases},
-        "files": "per colour stream <name>.{time_ns,joints3d,joints2d,visible,bbox,stage,parts,action}.npy, one row per written frame",
+        "files": "per colour stream <name>.{" + ",".join(ARRAYS) + "}.npy, one row per written frame",
     }
-    (gt / "truth.json").write_text(json.dumps(truth, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    return truth
-
-
-def truth_deviations(session: str | Path) -> list[dict]:
-    """The deviations a simulated session's truth records (``ground_truth/truth.json``); ``[]`` for a
-    session without simulator truth (a real recording)."""
-    path = Path(session) / "ground_truth" / "truth.json"
-    if not path.is_file():
-        return []
-    try:
-        return list(json.loads(path.read_text(encoding="utf-8")).get("deviations", []))
-    except json.JSONDecodeError as exc:
-        raise AsmcheckError(path, f"corrupt JSON ({exc.msg})") from None
-
-
-def wrong_motion_actions(session: str | Path) -> set[int]:
-    """The actions a simulated session's truth marks as done with the wrong motion."""
-    return {int(d["action"]) for d in truth_deviations(session) if d.get("mode") == "wrong-motion"}
-
-
-def load_truth(session: str | Path) -> dict:
-    """Read ``ground_truth/truth.json`` of a simulated session, plus its arrays as numpy."""
-    gt = Path(session) / "ground_truth"
-    path = gt / "truth.json"
-    if not path.is_file():
-        raise AsmcheckError(path, "missing: this session has no simulator ground truth")
-    truth = json.loads(path.read_text(encoding="utf-8"))
-    truth["arrays"] = {
-        name: {key: np.load(gt / f"{name}.{key}.npy") for key in ("time_ns", "joints3d", "joints2d", "visible", "bbox", "stage", "parts", "action")}
-        for name in truth["frames"]
-    }
+    truth_path(out).write_text(json.dumps(truth, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return truth

@@ -828,7 +828,7 @@ def train_stages(
     Labels come from each session's stage_labels.csv (start_s,end_s,stage; seconds from the first frame) where an engineer wrote
     one, else from the simulator's truth. Sessions are split, never frames: the last --val sessions validate.
     """
-    from analysis.stages.models import train_stage_models
+    from analysis.stages.training import train_stage_models
     from recorder.config import load_procedure
 
     with _progress_bar("train") as bar:
@@ -906,7 +906,7 @@ SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of traini
 
 
 def _load_motions(specs: list[str]):
-    from analysis.similarity.motion_data import load_data
+    from analysis.verdict.motion_sources import load_data
 
     return [m for spec in specs for m in load_data(spec)]
 
@@ -1093,7 +1093,7 @@ def bench_fusion(
     mediapipe: Annotated[bool, typer.Option(help="Also time MediaPipe per frame per view.")] = True,
 ) -> None:
     """3D fusion: error per solver variant on simulator truth, and batched vs per-point solver speed."""
-    from analysis.pipeline.pipeline_bench import fusion_benchmark, fusion_lines
+    from analysis.hands.fusion_bench import fusion_benchmark, fusion_lines
 
     for line in fusion_lines(fusion_benchmark(session, noise_px, missing, seed, mediapipe)):
         typer.echo(line)
@@ -1150,7 +1150,7 @@ def bench_stages(
     every: Annotated[int, typer.Option(help="Run the models on every n-th frame set.")] = 1,
 ) -> None:
     """Stage inference: frame sets per second of each model folder on one session (decode and crop, then models + state machine)."""
-    from analysis.pipeline.pipeline_bench import stages_benchmark, stages_lines
+    from analysis.stages.stages_bench import stages_benchmark, stages_lines
 
     for line in stages_lines(stages_benchmark(models, session, every)):
         typer.echo(line)
@@ -1164,7 +1164,7 @@ def bench_similarity(
     seed: SeedOpt = 0,
 ) -> None:
     """Similarity: pairs scored per second (model vs DTW, same pairs) and the training step time of both configurations."""
-    from analysis.pipeline.pipeline_bench import similarity_benchmark, similarity_lines
+    from analysis.similarity.similarity_bench import similarity_benchmark, similarity_lines
 
     for line in similarity_lines(similarity_benchmark(model, _load_motions(data), pairs, seed)):
         typer.echo(line)

@@ -173,7 +173,7 @@ def run_demo(out: Path, config: DemoConfig | None = None, say: Callable[[str], N
     from analysis.verdict.templates import add_template, load_template
     from analysis.verdict.verdict import check_against_truth, read_report
     from recorder.config import load_procedure
-    from recorder.sim.station import truth_deviations
+    from recorder.sim.truth import truth_deviations
 
     config = DemoConfig() if config is None else config
     start = time.perf_counter()

@@ -15,7 +15,7 @@ import pytest
 from conftest import HAVE_HAND_MODEL, REPO
 
 from analysis.stages.datasets import cell_items, crop, fixture_roi
-from analysis.stages.labels import LABELS_FILE, session_samples, stage_strides
+from analysis.stages.labels import LABELS_FILE, session_samples
 from analysis.stages.models import StageModels, cells
 from analysis.stages.training import train_stage_models
 from recorder.config import load_procedure
@@ -51,25 +51,12 @@ def test_cell_items_label_the_other_stages_as_before_or_after() -> None:
         cell_items(items, [2, 3, 4], "far")
 
 
-def test_short_stages_are_sampled_more_densely() -> None:
-    labels = np.repeat([0, 1, 2, 3, 4, 5, 6], [5, 36, 48, 48, 45, 60, 15])  # 0: unlabelled; the median stage lasts 48 frames
-    assert stage_strides(labels, 3) == {1: 2, 2: 3, 3: 3, 4: 3, 5: 3, 6: 1}  # round(3 * 36 / 48) = 2, the last stage every frame
-    assert stage_strides(labels, 1) == {s: 1 for s in range(1, 7)}
-    assert stage_strides(np.zeros(10, int), 3) == {}
-
-
-def test_dense_and_even_sampling_of_a_session(tiny_sessions) -> None:
-    even = session_samples(tiny_sessions[0], 3, 6)
-    dense = session_samples(tiny_sessions[0], 3, 6, "dense")
+def test_every_stride_th_labelled_frame_is_sampled(tiny_sessions) -> None:
+    samples = session_samples(tiny_sessions[0], 3, 6)
     truth = stage_per_frame(tiny_sessions[0], "kinect")
-    assert [s.frame for s in even if s.view == "kinect"] == [i for i in range(0, len(truth), 3) if truth[i] > 0]
-    steps = stage_strides(truth, 3)
-    for stage, step in steps.items():
-        frames = [s.frame for s in dense if s.view == "kinect" and s.stage == stage]
-        assert frames == list(np.flatnonzero(truth == stage)[::step])
-    assert min(steps.values()) < 3 and len(dense) > len(even)  # the tiny session's shortest stage is taken more often
-    with pytest.raises(ValueError, match="sampling must be one of"):
-        session_samples(tiny_sessions[0], 3, 6, "sparse")
+    kinect = [s for s in samples if s.view == "kinect"]
+    assert [s.frame for s in kinect] == [i for i in range(0, len(truth), 3) if truth[i] > 0]
+    assert [s.stage for s in kinect] == [int(truth[s.frame]) for s in kinect]
 
 
 class LeftOrRight:
@@ -126,16 +113,19 @@ def tiny_sessions(tmp_path_factory) -> list[Path]:
 def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_path: Path) -> None:
     proc = load_procedure()
     assert {s.stage for s in session_samples(tiny_sessions[0], 1, 6)} == {1, 2, 3, 4, 5, 6}
+    single = train_stage_models(tiny_sessions, tmp_path / "single", proc, mode="single", epochs=1, imgsz=64, stride=2, batch=16)
+    assert set(single["cells"]) == {"0"} and single["cells"]["0"]["classes"] == [1, 2, 3, 4, 5, 6]
     manifest = train_stage_models(
-        tiny_sessions, tmp_path / "group", proc, mode="group", epochs=1, imgsz=64, stride=2, batch=16, group_init=True, cell_epochs=1, cell_images="all"
+        tiny_sessions, tmp_path / "group", proc, mode="group", imgsz=64, stride=2, batch=16, base_model=tmp_path / "single", cell_epochs=1, cell_images="all"
     )
     assert set(manifest["cells"]) == {"1", "2", "3", "4", "5", "6"} and manifest["cells"]["3"]["classes"] == [2, 3, 4]
     from analysis.stages.ultralytics_env import ultralytics_config_dir
 
     assert os.environ["YOLO_CONFIG_DIR"] == str(ultralytics_config_dir()) and ultralytics_config_dir().is_dir()  # not in the removed temp dir
-    assert manifest["sampling"] == {"stride": 2, "short_stages": "even"}
+    assert manifest["sampling"] == {"stride": 2}
     assert manifest["cell_images"] == "all" and manifest["cells"]["3"]["other_stage_images"] > 0 and manifest["cells"]["2"]["other_stage_images"] > 0
-    assert manifest["base_model"]["classes"] == [1, 2, 3, 4, 5, 6]  # the single model every cell started from
+    assert manifest["base_model"]["folder"] == str(tmp_path / "single")  # the single model every cell started from
+    assert {c["epochs"] for c in manifest["cells"].values()} == {1}  # cell_epochs, not the group's default 8
     models = StageModels(tmp_path / "group")
     stage, conf = models.predict(3, np.zeros((4, 64, 64, 3), np.uint8), "none")
     assert stage.shape == (4,) and set(stage) <= {2, 3, 4} and np.all((conf > 0) & (conf <= 1))
@@ -158,14 +148,14 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         on.scores = lambda cell, images, tta: (asked.append(tta), real(cell, images, tta))[1]
 
     spy(models)
-    for fusion, tta, cells_per_stage in (("active", "flip", 1), ("neighbours", "none", 3), ("neighbours", "flip", 3)):
-        settings = dataclasses.replace(proc.settings.stages, every=2, fusion=fusion, tta=tta)
+    for combine, tta, cells_per_stage in (("active", "flip", 1), ("neighbours", "none", 3), ("neighbours", "flip", 3)):
+        settings = dataclasses.replace(proc.settings.stages, every=2, combine=combine, tta=tta)
         asked.clear()
         timeline, cells = infer(models, inputs, have, chosen, len(sets), settings)
         assert asked and set(asked) == {tta}
         direct = {c: np.stack([models.scores(c, x, tta) for x in inputs]) for c in models.models}  # (V, J, n_stages) on every input
         at = [(int(k), cells.col[t]) for t, k in enumerate(timeline.used)]
-        want = np.stack([read_stage(k, {c: direct[c][:, j] for c in window_cells(models, k, fusion)}, fusion)[0] for k, j in at], 1)
+        want = np.stack([read_stage(k, {c: direct[c][:, j] for c in window_cells(models, k, combine)}, combine)[0] for k, j in at], 1)
         np.testing.assert_array_equal(np.ma.getdata(cells.views_over(timeline.used)[0]), want)
         assert 0 < cells.evaluated <= have.sum() * cells_per_stage * (1 + len(timeline.transitions))
         np.testing.assert_array_equal(timeline.active, evaluate_session(models, tiny_sessions[1], proc, settings).active)
@@ -175,7 +165,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         live = LiveAnalysis(session.rig(), proc, stage_models=tmp_path / "group")
         spy(live.models)
         frames = {n: list(session.frames(n, 0, int(sets.frame_index[n].data[0]) + 1))[-1] for n in names}  # frame set 0
-        assert (cells.fusion, cells.rule, cells.tta) == (proc.settings.stages.fusion, proc.settings.stages.consensus, proc.settings.stages.tta)
+        assert (cells.combine, cells.rule, cells.tta) == (proc.settings.stages.combine, proc.settings.stages.consensus, proc.settings.stages.tta)
         asked.clear()
         assert live.stage_consensus(frames) == cells.consensus_at(1, 0)
         assert set(asked) == {proc.settings.stages.tta}
@@ -190,8 +180,6 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
         train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="single", base_model=tmp_path / "group")
     with pytest.raises(AsmcheckError, match="use it with --mode group"):
         train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="single", cell_images="all")
-    with pytest.raises(AsmcheckError, match="use one of them"):
-        train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="group", base_model=tmp_path / "group", group_init=True)
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "manifest.json").write_text('{"mode": "single", "task": "classify", "imgsz": 128, "stages": 6, "roi": {"margin_m": 0.015, "height_m": 0.1}}')
@@ -285,7 +273,6 @@ def test_training_defaults_depend_on_the_mode() -> None:
     from analysis.stages.training import training_defaults
 
     assert training_defaults("group", None, None) == (8, "all")
-    assert training_defaults("group", None, None, from_single=True) == (10, "all")  # the single model the cells start from
     assert training_defaults("group", 12, "neighbours") == (12, "neighbours")
     assert training_defaults("single", None, None) == (10, None)
     with pytest.raises(AsmcheckError, match="use it with --mode group"):
@@ -324,8 +311,21 @@ def test_neighbour_vote_asks_the_two_cells_that_know_both_stages() -> None:
         neighbour_vote(3, {2: cell2, 4: cell4})
 
 
+def vote_evidence(per_view: np.ma.MaskedArray):
+    """Evidence for :func:`redate_onsets` from the views' votes: ``per_view`` is the ``(V, T)`` stage each view gave at
+    each frame set as read for the stage then active (masked: no image); a vote for ``a`` weighs 1
+    for ``a``, one for ``b`` 1 for ``b``, any other 0 for both."""
+    per_view = np.ma.asarray(per_view)
+    data, have = np.ma.getdata(per_view), ~np.ma.getmaskarray(per_view)
+
+    def evidence(a: int, b: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        return have[:, lo:hi] & (data[:, lo:hi] == a), have[:, lo:hi] & (data[:, lo:hi] == b)
+
+    return evidence
+
+
 def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
-    from analysis.stages.timeline import consensus, redate_onsets, run_state_machine, vote_evidence
+    from analysis.stages.timeline import consensus, redate_onsets, run_state_machine
 
     # three views; stage 2 from frame set 20, but one view lags and at 23-24 two views flicker back to 1
     votes = np.ones((3, 60), np.int64)

@@ -99,7 +99,7 @@ def accuracy_table(data: FusionBenchData, window: int = 5, max_gap: int = 5, bon
         key = tuple(views)
         common.setdefault(key, fused)  # points the views alone fuse (first variant of this view set)
         row = {"variant": name, "fused_share": float(fused.mean())}
-        for smoothing in ("none", "thesis", "savgol"):
+        for smoothing in ("none", "trailing-mean", "savgol"):
             Xs = smooth(X, smoothing, window, max_gap)[0]
             e = _errors(Xs, data.truth)
             row[smoothing] = (float(np.median(e)), float(np.percentile(e, 95)))
@@ -220,9 +220,9 @@ def fusion_lines(result: dict) -> list[str]:
     lines = [
         f"fusion accuracy on simulator truth ({result['session']}): 2D noise {result['noise_px']:g} px, {100 * result['missing']:.0f}% of detections missing"
     ]
-    lines.append(f"  {'variant':<50}{'fused':>7}   {'raw med / p95 mm':>17}   {'thesis W=5':>13}   {'savgol':>13}")
+    lines.append(f"  {'variant':<50}{'fused':>7}   {'raw med / p95 mm':>17}   {'trailing W=5':>13}   {'savgol':>13}")
     for row in result["accuracy"]:
-        cells = "   ".join(f"{row[k][0]:6.2f} / {row[k][1]:5.2f}" for k in ("none", "thesis", "savgol"))
+        cells = "   ".join(f"{row[k][0]:6.2f} / {row[k][1]:5.2f}" for k in ("none", "trailing-mean", "savgol"))
         lines.append(f"  {row['variant']:<50}{100 * row['fused_share']:>6.1f}%   {cells}")
         if "added_by_depth" in row:
             n, med, p95 = row["added_by_depth"]

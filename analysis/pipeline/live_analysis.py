@@ -97,15 +97,15 @@ class LiveAnalysis:
 
     def stage_consensus(self, images: Mapping[str, np.ndarray]) -> int | None:
         """The consensus over the views present (``None``: none) of what is read for the active stage
-        (``settings.stages.fusion``: the active cell, or the vote of the cells around it)."""
+        (``settings.stages.combine``: the active cell, or the vote of the cells around it)."""
         assert self.models is not None and self.filter is not None
         cams = [cam for cam in self.rig if cam.name in images]
         if not cams:
             return None
         inputs = np.stack([self.models.prepare(images[cam.name], cam, self.procedure) for cam in cams])
-        k, fusion, tta = self.filter.state, self.procedure.settings.stages.fusion, self.procedure.settings.stages.tta
-        probs = {c: self.models.scores(c, inputs, tta)[:, None] for c in window_cells(self.models, k, fusion)}  # (V, 1, n_stages)
-        cons = views_consensus(k, probs, np.ones((len(cams), 1), bool), self.procedure.settings.stages.consensus, fusion)
+        k, combine, tta = self.filter.state, self.procedure.settings.stages.combine, self.procedure.settings.stages.tta
+        probs = {c: self.models.scores(c, inputs, tta)[:, None] for c in window_cells(self.models, k, combine)}  # (V, 1, n_stages)
+        cons = views_consensus(k, probs, np.ones((len(cams), 1), bool), self.procedure.settings.stages.consensus, combine)
         return None if np.ma.getmaskarray(cons)[0] else int(cons[0])
 
     def on_frame_set(self, host_time_ns: int, images: Mapping[str, np.ndarray]) -> Sequence[Trigger]:

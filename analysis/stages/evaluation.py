@@ -2,7 +2,7 @@
 
 Per session: every view's fixture crop at every frame set; the truth is the simulator's stage of
 the reference stream's frame. Reported: per-stage precision and recall and the confusion matrix of
-per-view predictions (for a group, read for the true stage: by ``settings.stages.fusion``), the accuracy of
+per-view predictions (for a group, read for the true stage: by ``settings.stages.combine``), the accuracy of
 each view, the stage timeline accuracy after consensus and the stability filter, and the delay of
 each true transition (signed, frame sets from the true change to the transition's dated onset; a
 transition farther than ``DETECT_WINDOW`` is no detection, and every transition not matched to a

@@ -1,7 +1,7 @@
 """A view's assembly stage from the stage models, and the stage timeline inferred from all views.
 
 Every view's fixture crop is classified (:meth:`analysis.stages.models.StageModels.scores`). A view's
-stage at active stage k is read from the active cell k alone (``fusion = "active"``, the thesis)
+stage at active stage k is read from the active cell k alone (``combine = "active"``, the thesis)
 or from the vote of the cells that know both stages of each question (``"neighbours"``: cells k
 and k+1 on whether part k+1 is placed, cells k-1 and k on whether part k came out;
 :func:`neighbour_vote`); the end cells cover two stages, a ``single`` model all of them. The
@@ -18,10 +18,10 @@ from collections.abc import Callable, Mapping
 import numpy as np
 
 from analysis.stages.models import StageModels
-from analysis.stages.timeline import StageTimeline, consensus, nearest_sample, redate_onsets, run_state_machine, vote_evidence
+from analysis.stages.timeline import StageTimeline, consensus, nearest_sample, redate_onsets, run_state_machine
 from recorder.arrays import check_shape
 
-FUSIONS = ("active", "neighbours")
+COMBINE = ("active", "neighbours")
 
 
 def toward(k: int, forward: bool, probs: Mapping[int, np.ndarray]) -> np.ndarray:
@@ -62,24 +62,24 @@ def neighbour_vote(k: int, probs: Mapping[int, np.ndarray]) -> tuple[np.ndarray,
     return stage, np.where(forward, f, np.where(backward, b, 1.0 - np.maximum(f, b)))
 
 
-def window_cells(models: StageModels, k: int, fusion: str) -> list[int]:
+def window_cells(models: StageModels, k: int, combine: str) -> list[int]:
     """The cells whose predictions are read at active stage ``k`` (single: the one model)."""
     if models.mode == "single":
         return [min(models.models)]
-    return [k] if fusion == "active" else [c for c in (k - 1, k, k + 1) if c in models.models]
+    return [k] if combine == "active" else [c for c in (k - 1, k, k + 1) if c in models.models]
 
 
-def read_stage(k: int, probs: Mapping[int, np.ndarray], fusion: str) -> tuple[np.ndarray, np.ndarray]:
+def read_stage(k: int, probs: Mapping[int, np.ndarray], combine: str) -> tuple[np.ndarray, np.ndarray]:
     """Stage ``(...)`` and probability ``(...)`` at active stage ``k`` from the ``(..., n_stages)``
     probabilities of :func:`window_cells` (``active`` or single: the one cell's most probable stage)."""
-    if fusion == "active" or len(probs) == 1:
+    if combine == "active" or len(probs) == 1:
         (p,) = probs.values()
         best = p.argmax(axis=-1)
         return best + 1, np.take_along_axis(p, best[..., None], axis=-1)[..., 0]
     return neighbour_vote(k, probs)
 
 
-def views_consensus(k: int, probs: Mapping[int, np.ndarray], have: np.ndarray, rule: str, fusion: str) -> np.ma.MaskedArray:
+def views_consensus(k: int, probs: Mapping[int, np.ndarray], have: np.ndarray, rule: str, combine: str) -> np.ma.MaskedArray:
     """``(n,)`` consensus at active stage ``k`` (masked: none) from the cells' ``(V, n, n_stages)``
     per-view probabilities ``probs`` (:func:`window_cells`) and ``(V, n)`` presence ``have``.
 
@@ -89,11 +89,11 @@ def views_consensus(k: int, probs: Mapping[int, np.ndarray], have: np.ndarray, r
     """
     have = check_shape("have", np.asarray(have, bool), ("V", "n"))
     if rule != "mean":
-        stage, _ = read_stage(k, probs, fusion)
+        stage, _ = read_stage(k, probs, combine)
         return consensus(np.ma.array(stage, mask=~have), rule)
     n = have.sum(axis=0)
     mean = {c: np.where(have[..., None], p, 0.0).sum(axis=0) / np.maximum(n, 1)[:, None] for c, p in probs.items()}
-    stage, _ = read_stage(k, mean, fusion)
+    stage, _ = read_stage(k, mean, combine)
     return np.ma.array(stage, mask=n == 0)
 
 
@@ -125,7 +125,7 @@ class LazyCells:
     """Per-view predictions of each cell, computed in batched chunks only where a cell is asked.
 
     Frame set ``t`` takes the prediction of the nearest chosen frame set (:func:`nearest_sample`).
-    ``fusion`` (group only): ``active``, the active cell's own prediction (the thesis), or
+    ``combine`` (group only): ``active``, the active cell's own prediction (the thesis), or
     ``neighbours``, the vote of the cells around it (:func:`neighbour_vote`). ``tta``: each input
     read as it is (``none``) or also mirrored (``flip``; :meth:`StageModels.scores`, which checks it).
     """
@@ -138,15 +138,15 @@ class LazyCells:
         chosen: np.ndarray,
         T: int,
         rule: str,
-        fusion: str = "active",
+        combine: str = "active",
         chunk: int = 64,
         *,
         tta: str,
     ) -> None:
-        if fusion not in FUSIONS:
-            raise ValueError(f"fusion: expected one of {', '.join(FUSIONS)}, got {fusion!r}")
+        if combine not in COMBINE:
+            raise ValueError(f"combine: expected one of {', '.join(COMBINE)}, got {combine!r}")
         self.models, self.inputs, self.have, self.rule, self.chunk = models, inputs, have, rule, chunk
-        self.fusion, self.tta = fusion, tta
+        self.combine, self.tta = combine, tta
         V, J = have.shape
         self.col = nearest_sample(chosen, T) if len(chosen) else np.full(T, -1)  # (T,) chosen column used at t
         self.probs = {k: np.zeros((V, J, models.n_stages)) for k in models.models}
@@ -166,7 +166,7 @@ class LazyCells:
     def _window(self, k: int, cols: np.ndarray) -> dict[int, np.ndarray]:
         """The ``(V, n, n_stages)`` probabilities at ``cols`` of the cells read at active stage ``k``
         (:func:`window_cells`), computed where still missing."""
-        cells = window_cells(self.models, k, self.fusion)
+        cells = window_cells(self.models, k, self.combine)
         for c in cells:
             for j in np.unique(cols[~self.done[c][cols]]):  # a chunk from the first missing column on, then the next still missing
                 if not self.done[c][j]:
@@ -185,7 +185,7 @@ class LazyCells:
     def read(self, k: int, cols: np.ndarray) -> tuple[np.ma.MaskedArray, np.ndarray]:
         """``(V, n)`` per-view stage (masked: no image) and probability (NaN: no image) for active stage
         ``k`` (single: any) at the chosen columns ``cols`` ``(n,)``."""
-        stage, conf = read_stage(k, self._window(k, cols), self.fusion)
+        stage, conf = read_stage(k, self._window(k, cols), self.combine)
         have = self.have[:, cols]
         return np.ma.array(stage, mask=~have), np.where(have, conf, np.nan)
 
@@ -207,20 +207,18 @@ class LazyCells:
         if j < 0:
             return None
         cols = np.array([j])
-        c = views_consensus(cell, self._window(cell, cols), self.have[:, cols], self.rule, self.fusion)
+        c = views_consensus(cell, self._window(cell, cols), self.have[:, cols], self.rule, self.combine)
         return None if np.ma.getmaskarray(c)[0] else int(np.ma.getdata(c)[0])
 
 
 def infer(models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, settings) -> tuple[StageTimeline, LazyCells]:
     """The stage timeline: the active cell's model or its neighbours' vote (group) or the single
-    model, consensus, stability filter, and (``settings.onset``: ``soft`` or ``fit``) :func:`redate_onsets`."""
-    cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.fusion, tta=settings.tta)
+    model, consensus, stability filter, and (``settings.onset`` ``soft``) :func:`redate_onsets`."""
+    cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.combine, tta=settings.tta)
     if models.mode == "single":
         timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single", settings.tolerance)
     else:
         timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group", settings.tolerance)
     if settings.onset == "soft":
         timeline = redate_onsets(timeline, cells.evidence)
-    elif settings.onset == "fit":
-        timeline = redate_onsets(timeline, vote_evidence(cells.views_over(timeline.used)[0]))
     return timeline, cells

@@ -18,7 +18,6 @@ from recorder.session import open_session
 from recorder.sim.truth import boxes, stage_per_frame
 
 LABELS_FILE = "stage_labels.csv"  # SESSION/stage_labels.csv: start_s,end_s,stage (seconds from the session's first frame)
-SAMPLING = ("even", "dense")  # every stride-th frame of every stage (the default), or short stages' frames more densely
 
 
 @dataclass
@@ -91,36 +90,14 @@ def frame_stages(session_path: Path, n_stages: int) -> dict[str, np.ndarray]:
     return out
 
 
-def stage_strides(stages: np.ndarray, stride: int) -> dict[int, int]:
-    """Per-stage frame step of one view's labels ``(N,)`` (0: unlabelled): ``stride`` for a stage of
-    the median length, proportionally less (at least 1) for a shorter one.
-
-    A stage that lasts a third of the median (the last one, in simulated sessions) is then sampled at
-    every frame instead of every ``stride``-th, so it gives about as many distinct images as the
-    others, where oversampling alone would repeat a third as many.
-    """
-    ids, counts = np.unique(stages[stages > 0], return_counts=True)
-    if not len(ids):
-        return {}
-    ref = float(np.median(counts))
-    return {int(s): int(np.clip(round(stride * n / ref), 1, stride)) for s, n in zip(ids, counts, strict=True)}
-
-
-def session_samples(session_path: Path, stride: int, n_stages: int, sampling: str = "even") -> list[Sample]:
+def session_samples(session_path: Path, stride: int, n_stages: int) -> list[Sample]:
     """Labelled frames of a session (:func:`frame_stages`): every ``stride``-th frame of every colour
-    stream, and with ``sampling="dense"`` shorter stages more densely (:func:`stage_strides`); each
-    with the workpiece box where the simulator's truth knows it."""
-    if sampling not in SAMPLING:
-        raise ValueError(f"sampling must be one of {SAMPLING}, got {sampling!r}")
+    stream, each with the workpiece box where the simulator's truth knows it."""
     session_path = Path(session_path)
     out = []
     for name, stages in frame_stages(session_path, n_stages).items():
         known = boxes(session_path, name)
-        if sampling == "dense":
-            steps = stage_strides(stages, stride)
-            frames = np.sort(np.concatenate([np.flatnonzero(stages == s)[::step] for s, step in steps.items()] or [np.zeros(0, int)]))
-        else:
-            frames = np.flatnonzero(stages[::stride] > 0) * stride
+        frames = np.flatnonzero(stages[::stride] > 0) * stride
         for i in frames:
             box = None if known is None or not np.all(np.isfinite(known[i])) else tuple(float(v) for v in known[i])
             out.append(Sample(str(session_path), name, int(i), int(stages[i]), box))

@@ -2,7 +2,7 @@
 
 Each model folder decodes and crops the views once, then runs the stages step's own inference
 (:func:`analysis.stages.inference.infer`) with and without the test-time flip, a group also with
-each fusion; the training seconds per epoch of its manifest are shown beside.
+each combine; the training seconds per epoch of its manifest are shown beside.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from analysis.pipeline.sync import match_frame_sets
-from analysis.stages.inference import FUSIONS, infer, prepare_views
+from analysis.stages.inference import COMBINE, infer, prepare_views
 from analysis.stages.models import TTA, StageModels
 from recorder.session import open_session
 
@@ -20,7 +20,7 @@ from recorder.session import open_session
 def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1) -> dict:
     """Stage inference speed of each model folder on one session, same run: decoding and cropping
     the views, then the models with consensus and the stability filter (frame sets per second), with
-    and without the test-time flip (``settings.stages.tta``; a group also with each fusion)."""
+    and without the test-time flip (``settings.stages.tta``; a group also with each combine)."""
     session = open_session(session_path)
     procedure = session.procedure()
     settings = dataclasses.replace(procedure.settings.stages, every=every)
@@ -37,16 +37,16 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
             models.scores(cell, inputs[0, :8], "none")
         epochs = [c["seconds_per_epoch"] for c in models.manifest["cells"].values()]
         base = models.manifest.get("base_model")
-        fusions = FUSIONS if models.mode == "group" else ("-",)  # a group both ways: the vote of the neighbours costs more models
-        for fusion, tta in ((f, a) for f in fusions for a in TTA):
+        combines = COMBINE if models.mode == "group" else ("-",)  # a group both ways: the vote of the neighbours costs more models
+        for combine, tta in ((f, a) for f in combines for a in TTA):
             t2 = time.perf_counter()
-            timeline, cells = infer(models, inputs, have, chosen, T, dataclasses.replace(settings, tta=tta, **({} if fusion == "-" else {"fusion": fusion})))
+            timeline, cells = infer(models, inputs, have, chosen, T, dataclasses.replace(settings, tta=tta, **({} if combine == "-" else {"combine": combine})))
             t3 = time.perf_counter()
             rows.append(
                 {
                     "models": str(folder),
                     "mode": models.mode,
-                    "fusion": fusion,
+                    "combine": combine,
                     "tta": tta,
                     "task": models.task,
                     "prepare_s": t1 - t0,
@@ -66,7 +66,7 @@ def stages_lines(r: dict) -> list[str]:
     """The stage benchmark as a table and a one-line summary."""
     lines = [
         f"session {r['session']}: {r['frame_sets']} frame sets x {r['views']} views, models on every {r['every']}. frame set",
-        f"  {'models':<28} {'mode':<7} {'fusion':<10} {'tta':<5} {'task':<9} {'decode+crop s':>13} {'infer s':>8} {'crops':>7} "
+        f"  {'models':<28} {'mode':<7} {'combine':<10} {'tta':<5} {'task':<9} {'decode+crop s':>13} {'infer s':>8} {'crops':>7} "
         f"{'sets/s (infer)':>14} {'sets/s (all)':>12} {'train s/epoch':>16}",
     ]
     for row in r["rows"]:
@@ -75,7 +75,7 @@ def stages_lines(r: dict) -> list[str]:
         if row["base_s_per_epoch"] is not None:
             ep = f"{row['base_s_per_epoch']:.1f} + cells {ep}"
         lines.append(
-            f"  {Path(row['models']).name:<28} {row['mode']:<7} {row['fusion']:<10} {row['tta']:<5} {row['task']:<9} "
+            f"  {Path(row['models']).name:<28} {row['mode']:<7} {row['combine']:<10} {row['tta']:<5} {row['task']:<9} "
             f"{row['prepare_s']:13.1f} {row['infer_s']:8.1f} {row['crops']:7d} "
             f"{row['sets_per_s_infer']:14.1f} {row['sets_per_s_total']:12.1f} {ep:>16}"
         )
@@ -83,7 +83,8 @@ def stages_lines(r: dict) -> list[str]:
     lines.append(
         "stages: "
         + ", ".join(
-            f"{Path(row['models']).name} ({row['mode']}{name[row['fusion']]}, tta {row['tta']}) {row['sets_per_s_infer']:.0f} frame sets/s" for row in r["rows"]
+            f"{Path(row['models']).name} ({row['mode']}{name[row['combine']]}, tta {row['tta']}) {row['sets_per_s_infer']:.0f} frame sets/s"
+            for row in r["rows"]
         )
         + " (inference)"
     )

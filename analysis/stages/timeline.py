@@ -137,25 +137,12 @@ Evidence = Callable[[int, int, int, int], tuple[np.ndarray, np.ndarray]]
 at frame sets ``lo .. hi - 1`` (0 where a view has no image)."""
 
 
-def vote_evidence(per_view: np.ma.MaskedArray) -> Evidence:
-    """:data:`Evidence` from the views' votes: ``per_view`` is the ``(V, T)`` stage each view gave at
-    each frame set as read for the stage then active (masked: no image); a vote for ``a`` weighs 1
-    for ``a``, one for ``b`` 1 for ``b``, any other 0 for both."""
-    per_view = check_shape("per_view", per_view, ("V", "T"))
-    data, have = np.ma.getdata(per_view), ~np.ma.getmaskarray(per_view)
-
-    def evidence(a: int, b: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-        return have[:, lo:hi] & (data[:, lo:hi] == a), have[:, lo:hi] & (data[:, lo:hi] == b)
-
-    return evidence
-
-
 def redate_onsets(timeline: StageTimeline, evidence: Evidence) -> StageTimeline:
     """Date each transition at the change point of the views' evidence, offline.
 
     For the transition from ``a`` to ``b`` confirmed at ``c``, over the frame sets since the previous
     confirmation (``w0 .. c``), the onset ``s`` maximises the weight for ``a`` before ``s`` plus the
-    weight for ``b`` from ``s`` on (a step fitted to the views; :func:`vote_evidence`, or
+    weight for ``b`` from ``s`` on (a step fitted to the views;
     :meth:`analysis.stages.inference.LazyCells.evidence`: the views' probabilities); of a run of
     equally good onsets (frame sets with weight for neither) the middle one is taken. A flicker just after the change (a view or a
     frame set that still shows the old stage) then no longer dates the transition at the end of the

@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from analysis.stages.datasets import ROI_HEIGHT_M, ROI_MARGIN_M, balance_classes, cell_items, check_cell_images, detection_cell, write_images
-from analysis.stages.labels import SAMPLING, session_samples
+from analysis.stages.labels import session_samples
 from analysis.stages.models import MANIFEST, MODES, TASKS, cells
 from analysis.stages.ultralytics_env import set_ultralytics_env, start_from, ultralytics_config_dir
 from recorder.config import Procedure
@@ -30,18 +30,18 @@ from recorder.errors import AsmcheckError
 # is a few pixels), and RandAugment's colour operations blur the part colours. Kept: flips, mild
 # colour and brightness jitter (lighting varies between stations).
 AUGMENT = {"scale": 0.0, "erasing": 0.0, "auto_augment": None, "hsv_h": 0.01, "hsv_s": 0.3, "hsv_v": 0.3, "fliplr": 0.5}
-DEFAULT_EPOCHS = {"single": 10, "group": 8}  # group: its cells see 1.4 times the images per epoch (cell_images "all"); README
+DEFAULT_EPOCHS = {"single": 10, "group": 8}  # group: its cells see 1.4 times the images per epoch (cell_images "all")
 
 
-def training_defaults(mode: str, epochs: int | None, cell_images: str | None, from_single: bool = False) -> tuple[int, str | None]:
+def training_defaults(mode: str, epochs: int | None, cell_images: str | None) -> tuple[int, str | None]:
     """``epochs`` and ``cell_images`` as given, else the mode's defaults: a group's cells learn from
-    all images (``"all"``) for 8 epochs, a single model (or the single model cells start from) 10."""
+    all images (``"all"``) for 8 epochs, a single model 10."""
     if cell_images is not None and mode != "group":
         raise AsmcheckError(None, f"--cell-images {cell_images} chooses the images of a group's cells: use it with --mode group")
     if mode == "group":
         cell_images = "all" if cell_images is None else cell_images
         check_cell_images(cell_images)
-    return (DEFAULT_EPOCHS["single" if from_single else mode] if epochs is None else epochs), cell_images
+    return (DEFAULT_EPOCHS[mode] if epochs is None else epochs), cell_images
 
 
 def train_stage_models(
@@ -60,40 +60,32 @@ def train_stage_models(
     progress: Callable[[int, int], None] | None = None,
     task: str = "classify",
     device: str = "cpu",
-    group_init: bool = False,
     cell_epochs: int = 3,
     base_model: Path | None = None,
     seed: int = 0,
     cell_images: str | None = None,
-    sampling: str = "even",
 ) -> dict:
     """Build the datasets and train every cell; write ``out/model_<id>.pt`` and ``out/manifest.json``.
 
     The last ``val_sessions`` sessions are the validation set. ``task`` ``classify`` trains
     ``yolov8n-cls`` on fixture crops; ``detect`` trains ``yolov8s`` (the thesis's choice) on whole
     frames with a box around the workpiece labelled with the stage (needs known boxes: simulated
-    sessions). A ``group`` with ``group_init`` first trains a single model over all stages for
-    ``epochs`` and starts every cell from its weights for ``cell_epochs`` more: each cell then
-    specialises features learnt from every stage's images, instead of learning from the third of
-    them it covers, and (classify) its class layer starts from the single model's rows of its stages.
-    ``base_model`` (a folder of a trained single classifier of the same task, size and crop box)
-    is such a start without training it again. ``seed`` is ultralytics' training seed (training is
+    sessions). A ``group`` with ``base_model`` (a folder of a trained single classifier of the
+    same task, size and crop box) starts every cell from its weights and trains it for
+    ``cell_epochs``: each cell then specialises features learnt from every stage's images, and
+    (classify) its class layer starts from the single model's rows of its stages. ``seed`` is ultralytics' training seed (training is
     deterministic for one seed; the spread between seeds is a measure of what a comparison can tell).
     ``cell_images`` (group) chooses what a cell learns from (:func:`cell_items`): ``neighbours``, only
     its stages' images (the thesis), or ``all`` (the default), also the other stages' as before or
-    after it. ``sampling`` ``even`` (the default) takes every ``stride``-th frame of every stage,
-    ``dense`` a stage shorter than the median stage more often (:func:`stage_strides`); by
-    measurement dense helps a single model and not a group (README, assembly stages). ``epochs``
-    defaults to :data:`DEFAULT_EPOCHS` of the mode: a group's cells with all images see 1.4 times
-    the images per epoch, and 8 epochs keep the group within the 20-minute budget on a 2-core CPU
-    (README, assembly stages).
+    after it. Every ``stride``-th frame of every view is an image. ``epochs`` defaults to
+    :data:`DEFAULT_EPOCHS` of the mode: a group's cells with all images see 1.4 times the images per
+    epoch, and 8 epochs keep the group within 20 minutes on a 2-core x86 CPU
+    (docs/experiments.md).
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
     if task not in TASKS:
         raise AsmcheckError(None, f"--task {task!r}: expected one of {', '.join(TASKS)}")
-    if sampling not in SAMPLING:
-        raise AsmcheckError(None, f"--sampling {sampling!r}: expected one of {', '.join(SAMPLING)}")
     if imgsz < 64:
         raise AsmcheckError(None, f"--imgsz {imgsz}: at least 64 (ultralytics' BatchNorm needs it for small final batches)")
     if len(sessions) <= val_sessions:
@@ -103,14 +95,12 @@ def train_stage_models(
         raise AsmcheckError(out, "already exists and is not empty (nothing was overwritten)")
     if base_model is not None and mode != "group":
         raise AsmcheckError(None, "--base-model starts the cells of a group: use it with --mode group")
-    epochs, cell_images = training_defaults(mode, epochs, cell_images, from_single=group_init or base_model is not None)
-    if base_model is not None and group_init:
-        raise AsmcheckError(None, "--from-single trains the model the cells start from, --base-model names one: use one of them")
+    epochs, cell_images = training_defaults(mode, epochs, cell_images)
     n_stages = len(procedure.stages)
     given = None if base_model is None else _load_base(Path(base_model), task, imgsz, margin_m, height_m, n_stages)
     plan = cells(n_stages, mode)
-    train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride, n_stages, sampling)]
-    val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride, n_stages, sampling)]
+    train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride, n_stages)]
+    val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride, n_stages)]
     if task == "detect" and not any(s.box is not None for s in train_s):
         raise AsmcheckError(None, "--task detect needs workpiece boxes, which only simulated sessions have; use --task classify")
     out.mkdir(parents=True, exist_ok=True)
@@ -126,7 +116,7 @@ def train_stage_models(
         "sessions": [str(s) for s in sessions],
         "seed": seed,
         "cell_images": cell_images,
-        "sampling": {"stride": stride, "short_stages": sampling},
+        "sampling": {"stride": stride},
     }
     with tempfile.TemporaryDirectory(prefix="asmcheck-stages-") as tmp:
         tmp = Path(tmp)
@@ -180,10 +170,6 @@ def train_stage_models(
         base = given
         if given is not None:
             manifest["base_model"] = {"folder": str(base_model), "note": "a trained single model; every cell starts from its weights"}
-        elif mode == "group" and group_init:
-            state, info = fit("base", list(range(1, n_stages + 1)), epochs, None)
-            base = (state, info["classes"])
-            manifest["base_model"] = {**info, "note": "a single model over all stages; every cell starts from its weights"}
         for done, (cell, stages) in enumerate(plan.items()):
             images = cell_images if mode == "group" else "neighbours"  # a single model's one cell covers every stage
             state, info = fit(f"cell{cell}", stages, cell_epochs if base is not None else epochs, base, images)

@@ -110,3 +110,51 @@ def test_debug_shows_traceback(tmp_path: Path) -> None:
 @pytest.mark.parametrize("args", [("analyze",), ("analyze", "--from")])
 def test_usage_errors_exit_2(args) -> None:
     assert run(*args).returncode == 2
+
+
+@pytest.mark.parametrize(
+    ("group", "command", "args"),
+    [
+        ("train", "stages", ["--sessions", "A", "B", "C", "--out", "O"]),
+        ("train", "stages", ["--sessions", "A", "--sessions", "B", "--out", "O", "--sessions=C"]),
+        ("eval", "stages", ["--models", "M", "N", "--sessions", "A", "B", "C"]),
+        ("eval", "stages", ["--models", "M", "--models", "N", "--sessions", "A", "--sessions", "B", "C"]),
+        ("eval", "score", ["--sessions", "A", "B", "--sessions", "C", "--model", "M"]),
+        ("bench", "stages", ["--models", "M", "N", "--session", "S"]),
+    ],
+)
+def test_sessions_and_models_after_one_flag_or_each(group: str, command: str, args: list[str]) -> None:
+    import typer
+
+    from asmcheck.cli import app
+
+    cmd = typer.main.get_command(app).commands[group].commands[command]
+    params = cmd.make_context(command, list(args)).params
+    if "sessions" in params:
+        assert params["sessions"] == [Path("A"), Path("B"), Path("C")]
+    if "models" in params:
+        assert params["models"] == [Path("M"), Path("N")]
+
+
+def test_spread_values_leaves_other_options_alone() -> None:
+    from asmcheck.commands.options import spread_values
+
+    assert spread_values(["--sessions", "A", "B", "--out", "O", "X"]) == ["--sessions", "A", "--sessions", "B", "--out", "O", "X"]
+    assert spread_values(["--sessions=A", "B", "--", "C"]) == ["--sessions=A", "--sessions", "B", "--", "C"]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("train", "stages", "--sessions", "{tmp}/A", "--out", "{tmp}/O", "--mode", "pairs"),
+        ("simulate", "session", "{tmp}/OUT", "--deviation", "sloppy"),
+        ("calibrate", "export", "{tmp}/rig.json", "--format", "matlab", "--out", "{tmp}/O"),
+        ("train", "stages", "--sessions", "{tmp}/A", "--out", "{tmp}/O", "--from-single"),
+        ("simulate", "session", "{tmp}/OUT", "--table", "wood"),
+    ],
+)
+def test_bad_choices_and_removed_options_are_usage_errors(args, tmp_path: Path) -> None:
+    result = run(*(a.format(tmp=tmp_path) for a in args))
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert "Usage:" in result.stderr
+    assert not (tmp_path / "OUT").exists() and not (tmp_path / "O").exists()

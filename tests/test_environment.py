@@ -31,7 +31,11 @@ def test_recorder_import_pulls_no_heavy_packages() -> None:
 
 
 def test_cli_help_pulls_no_heavy_packages() -> None:
-    code = "import sys, asmcheck.cli; print(','.join(m for m in ('torch', 'ultralytics', 'mediapipe', 'rerun') if m in sys.modules))"
+    code = (
+        "import importlib, pkgutil, sys, asmcheck.cli, asmcheck.commands;"
+        "[importlib.import_module(f'asmcheck.commands.{m.name}') for m in pkgutil.iter_modules(asmcheck.commands.__path__)];"
+        "print(','.join(m for m in ('torch', 'ultralytics', 'mediapipe', 'rerun', 'analysis', 'review') if m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == ""
 

@@ -1,0 +1,137 @@
+"""``asmcheck bench``: speed and accuracy of each part, each against the obvious alternative, in one run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from asmcheck.commands.options import DataOpt, ManyValuesCommand, ProcedureOpt, SeedOpt, SetOpt, load_motions, models_option
+
+app = typer.Typer(help="Benchmarks: speed and accuracy, each against the obvious alternative, in one run.", no_args_is_help=True)
+
+DurationOpt = Annotated[float, typer.Option(help="Seconds to simulate when no --session is given.")]
+
+
+@app.command("fusion")
+def bench_fusion(
+    session: Annotated[Path | None, typer.Option(help="A simulated SESSION to measure on (default: simulate one, about a minute).", show_default=False)] = None,
+    noise_px: Annotated[float, typer.Option(help="Gaussian noise added to the true 2D joints, px.")] = 2.0,
+    missing: Annotated[float, typer.Option(help="Share of 2D detections dropped.")] = 0.05,
+    seed: Annotated[int, typer.Option(help="Noise seed.")] = 0,
+    mediapipe: Annotated[bool, typer.Option(help="Also time MediaPipe per frame per view (--no-mediapipe: the fusion only, quicker).")] = True,
+) -> None:
+    """3D fusion: error per solver variant on simulator truth, and batched vs per-point solver speed."""
+    from analysis.pipeline.pipeline_bench import fusion_benchmark, fusion_lines
+
+    for line in fusion_lines(fusion_benchmark(session, noise_px, missing, seed, mediapipe)):
+        typer.echo(line)
+
+
+def _bench_session(session: Path | None, duration: float, tmp: Path) -> Path:
+    """The benchmark's session: the one given, else ``duration`` seconds simulated at full size into ``tmp``."""
+    if session is not None:
+        return session
+    from recorder.sim.station import SimOptions, simulate_session
+
+    typer.echo(f"simulating {duration:.0f} s at full size ...")
+    return simulate_session(tmp / "session", SimOptions(seed=0, duration_s=duration)).path
+
+
+@app.command("pipeline")
+def bench_pipeline(
+    session: Annotated[
+        Path | None,
+        typer.Option(
+            help="SESSION to analyse (it is not modified). Default: simulate --duration s at full size first (60 s: about 10 minutes on a 2-core x86 CPU).",
+            show_default=False,
+        ),
+    ] = None,
+    duration: DurationOpt = 60.0,
+    workdir: Annotated[Path | None, typer.Option(help="Scratch folder (default: the system temp folder).", show_default=False)] = None,
+    procedure: ProcedureOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """Every analyze step from scratch: seconds, frame sets per second and the real-time factor per step and in total, and the
+    peak memory of the process tree; the defaults (views in parallel) against the views one after another, and, when
+    settings.stages.models is set, against the stage models on every frame set instead of settings.stages.every. Set the
+    models with --set (settings.stages.models, settings.score.model, templates.dir) to time the whole pipeline."""
+    import tempfile
+
+    from analysis.pipeline.pipeline_bench import PipelineVariant, pipeline_benchmark, pipeline_lines
+    from analysis.pipeline.runner import load_session_procedure
+    from recorder.session import open_session
+    from review.build import ANALYZE_STEPS
+
+    overrides = tuple(settings or ())
+    with tempfile.TemporaryDirectory(prefix="asmcheck-bench-", dir=workdir) as tmp:
+        session = _bench_session(session, duration, Path(tmp))
+        proc = load_session_procedure(open_session(session), procedure, overrides)
+        variants = [PipelineVariant("defaults", overrides), PipelineVariant("views one after another", overrides, workers=1)]
+        if proc.settings.stages.models and proc.settings.stages.every != 1:
+            variants.append(PipelineVariant("stage models every frame set", (*overrides, "settings.stages.every=1")))
+        result = pipeline_benchmark(session, list(ANALYZE_STEPS), variants, procedure_path=procedure, workdir=Path(tmp), progress=typer.echo)
+        for line in pipeline_lines(result):
+            typer.echo(line)
+
+
+@app.command("stages", cls=ManyValuesCommand)
+def bench_stages(
+    models: Annotated[list[Path], models_option("Folders written by `asmcheck train stages` (e.g. a single and a group), timed in one run.")],
+    session: Annotated[Path, typer.Option(help="A SESSION to run them on.")],
+    every: Annotated[int, typer.Option(help="Run the models on every n-th frame set (what settings.stages.every does in the analysis).")] = 1,
+) -> None:
+    """Stage inference: frame sets per second of each model folder on one session (decode and crop, then models + state machine)."""
+    from analysis.pipeline.pipeline_bench import stages_benchmark, stages_lines
+
+    for line in stages_lines(stages_benchmark(models, session, every)):
+        typer.echo(line)
+
+
+@app.command("similarity")
+def bench_similarity(
+    model: Annotated[Path, typer.Option(help="A folder written by `asmcheck train similarity`.")],
+    data: DataOpt,
+    pairs: Annotated[int, typer.Option(help="Pairs to score.")] = 2000,
+    seed: SeedOpt = 0,
+) -> None:
+    """Similarity: pairs scored per second (model vs DTW, same pairs) and the training step time of both configurations."""
+    from analysis.pipeline.pipeline_bench import similarity_benchmark, similarity_lines
+
+    for line in similarity_lines(similarity_benchmark(model, load_motions(data), pairs, seed)):
+        typer.echo(line)
+
+
+@app.command("record")
+def bench_record(
+    duration: Annotated[float, typer.Option(help="Seconds recorded per variant.")] = 60.0,
+    workdir: Annotated[Path | None, typer.Option(help="Where to record (default: the system temp folder); the disk under test.", show_default=False)] = None,
+) -> None:
+    """Recording at full size (1920x1080 colour + depth, 2 x 1024x576, 30 fps): drops, queue high-water and CPU per variant."""
+    from recorder.record_bench import record_benchmark, record_lines
+
+    for line in record_lines(record_benchmark(duration, progress=typer.echo, workdir=workdir)):
+        typer.echo(line)
+
+
+@app.command("review")
+def bench_review(
+    session: Annotated[
+        Path | None,
+        typer.Option(
+            help="SESSION to log (analysed or not). Default: simulate --duration s at full size first (60 s: about 10 minutes on a 2-core x86 CPU).",
+            show_default=False,
+        ),
+    ] = None,
+    duration: DurationOpt = 60.0,
+) -> None:
+    """Review recording: .rrd size per minute and logging time, H.264 video against JPEG frames, in one run."""
+    import tempfile
+
+    from review.review_bench import review_benchmark, review_lines
+
+    with tempfile.TemporaryDirectory(prefix="asmcheck-bench-") as tmp:
+        session = _bench_session(session, duration, Path(tmp))
+        for line in review_lines(review_benchmark(session)):
+            typer.echo(line)

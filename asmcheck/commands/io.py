@@ -1,0 +1,41 @@
+"""``asmcheck import`` and ``asmcheck export``: sessions from existing videos, and a session's 3D keypoints out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from asmcheck.commands.options import ForceOpt, NewSessionArg, ProcedureOpt, SessionArg, refuse_overwrite
+from asmcheck.commands.progress import progress_bar
+
+
+def import_session(
+    session: NewSessionArg,
+    video: Annotated[list[Path], typer.Option("--video", help="A synchronised video, one per camera, in the calibration's camera order (repeatable).")],
+    calibration: Annotated[Path, typer.Option(help="Rig JSON, or a folder of the reference rig's .dat files.")],
+    depth: Annotated[Path | None, typer.Option(help="16-bit depth video registered to the first camera.", show_default=False)] = None,
+    unit_m: Annotated[float, typer.Option("--unit-m", help="Metres per translation unit of a .dat calibration.")] = 1.0,
+    procedure: ProcedureOpt = None,
+) -> None:
+    """Build a SESSION from existing synchronised videos plus a calibration, so they can be analysed (`asmcheck analyze SESSION`)."""
+    from recorder.config import load_procedure
+    from recorder.importer import import_videos
+
+    with progress_bar("import") as bar:
+        task = bar.add_task("import", total=None)
+        out = import_videos(session, video, calibration, depth, unit_m, load_procedure(procedure), progress=lambda d, t: bar.update(task, completed=d, total=t))
+    typer.echo(f"wrote {out}")
+
+
+def export_keypoints(
+    session: SessionArg,
+    csv: Annotated[Path, typer.Option("--csv", help="CSV file to write: one row per frame set, <joint>_x_m ... columns (smoothed 3D keypoints).")],
+    force: ForceOpt = False,
+) -> None:
+    """Export an analysed session's 3D hand keypoints, e.g. for a spreadsheet or another tool."""
+    from analysis.hands.keypoints3d import export_csv
+
+    refuse_overwrite(csv, force)
+    typer.echo(f"wrote {export_csv(session, csv)}")

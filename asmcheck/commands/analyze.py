@@ -17,7 +17,7 @@ def analyze(
         Path, typer.Argument(help="SESSION folder, or a folder of sessions (every subfolder with a session.json is analysed).", show_default=False)
     ],
     from_step: Annotated[
-        str | None, typer.Option("--from", help="Rerun this step and every later one, even if up to date (steps: see below).", show_default=False)
+        str | None, typer.Option("--from", help="Rerun this step and every later one, even if up to date (one of the steps listed above).", show_default=False)
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Rerun every step, even if up to date.")] = False,
     jobs: Annotated[

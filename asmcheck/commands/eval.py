@@ -30,7 +30,7 @@ app = typer.Typer(help="Evaluate trained models on held-out sessions.", no_args_
 
 @app.command("stages", cls=ManyValuesCommand)
 def eval_stages(
-    models: Annotated[list[Path], models_option("Folders written by `asmcheck train stages` (several: compared side by side).")],
+    models: Annotated[list[Path], models_option("Folders written by `asmcheck train stages`, compared side by side.")],
     sessions: Annotated[list[Path], sessions_option("Held-out simulated sessions (not used for training).")],
     procedure: ProcedureOpt = None,
     settings: SetOpt = None,

@@ -1,6 +1,7 @@
 """The command line's shared vocabulary: options and arguments used by several commands, the fixed
-choices (as ``Enum`` s that typer checks: a value outside them is a usage error, exit code 2), and
-the two parsing rules that commands share.
+choices (as ``Enum`` s that typer checks: a value outside them is a usage error, exit code 2), the
+two parsing rules that commands share (several values after one flag; a group's default command),
+and what the shared options mean (``--force``, ``--data``, ``--config``).
 
 A choice reaches the library as its string (``choice.value``), converted at the call.
 """
@@ -127,7 +128,7 @@ DataOpt = Annotated[
         "(analysed sessions; actions the simulator's truth marks as done with the wrong motion are their own class).",
     ),
 ]
-SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of training (the same seed gives the same result).")]
+SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of training (other seeds show the spread between runs).")]
 _CONFIG_HELP = "default (asmcheck's, chosen by measurement) or thesis (d_model 128, 8 heads, 100 frames, no augmentation)."
 ConfigOpt = Annotated[SimilarityConfig, typer.Option("--config", help=_CONFIG_HELP)]
 OptionalConfigOpt = Annotated[SimilarityConfig | None, typer.Option("--config", help=_CONFIG_HELP, show_default=False)]

@@ -33,7 +33,7 @@ class Material:
     albedo: tuple[float, float, float]
     obj_id: int
     specular: float = 0.05
-    texture: str = ""  # "" | "wood" | "skin" | "checker"
+    texture: str = ""  # "" | "skin"
 
 
 @dataclass(frozen=True)
@@ -285,11 +285,7 @@ def shade(material: Material, normals: np.ndarray, dirs: np.ndarray, hits: np.nd
     half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), F32(1e-6))
     spec = np.clip(_dot(n, half), 0, 1) ** 24
     albedo = np.broadcast_to(np.asarray(material.albedo, F32), n.shape).copy()
-    if material.texture == "wood":
-        x, y = hits[:, 0], hits[:, 1]
-        grain = 1 + 0.07 * np.sin(90 * x + 4 * np.sin(11 * y)) + 0.03 * np.sin(260 * x + 7 * y)
-        albedo *= grain[:, None]
-    elif material.texture == "skin":
+    if material.texture == "skin":
         albedo *= (1 + 0.04 * np.sin(400 * hits[:, 0]) * np.sin(380 * hits[:, 1]))[:, None]
     light = lighting.ambient + lighting.key * diff
     return albedo * light[:, None] + material.specular * spec[:, None]

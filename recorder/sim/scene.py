@@ -28,10 +28,9 @@ def rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-# Table tops: linear RGB albedo and texture. Assembly stations usually work on an ESD mat (matte
-# blue-grey); the first simulator versions had a wood-coloured top, on which MediaPipe's palm
-# detector finds the skin-toned hand far less often (measured: docs/simulator.md).
-TABLE_SURFACES = {"esd": ((0.22, 0.30, 0.36), ""), "wood": ((0.55, 0.42, 0.28), "wood")}
+# The table top's linear RGB albedo: an ESD mat (matte blue-grey), as assembly stations usually
+# have. On a wood-coloured top MediaPipe's palm detector finds the skin-toned hand far less often.
+TABLE_COLOUR = (0.22, 0.30, 0.36)
 
 
 @dataclass(frozen=True)
@@ -107,16 +106,10 @@ class Station:
     lighting: Lighting
     table_colour: tuple[float, float, float]
     bin_colours: tuple[tuple[float, float, float], ...]
-    table_texture: str = ""
 
     @classmethod
-    def build(cls, procedure: Procedure, rng: np.random.Generator, surface: str = "esd") -> Station:
-        """The station of a procedure, with colours, lighting and small pose jitter drawn from ``rng``.
-
-        ``surface``: the table top, one of :data:`TABLE_SURFACES`.
-        """
-        if surface not in TABLE_SURFACES:
-            raise ValueError(f"table surface must be one of {tuple(TABLE_SURFACES)}, got {surface!r}")
+    def build(cls, procedure: Procedure, rng: np.random.Generator) -> Station:
+        """The station of a procedure, with colours, lighting and small pose jitter drawn from ``rng``."""
         if procedure.fixture is None:
             raise ValueError("the simulator needs a [fixture] in the procedure")
         fixture = procedure.fixture
@@ -156,10 +149,9 @@ class Station:
         light = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.2, 0.5), -1.0])
         light /= np.linalg.norm(light)
         lighting = Lighting(light, ambient=rng.uniform(0.28, 0.4), key=rng.uniform(0.65, 0.85), background=tuple(rng.uniform(0.25, 0.4, 3).round(3)))
-        base_colour, texture = TABLE_SURFACES[surface]
-        table = tuple(float(c) for c in np.array(base_colour) * rng.uniform(0.85, 1.15, 3))
+        table = tuple(float(c) for c in np.array(TABLE_COLOUR) * rng.uniform(0.85, 1.15, 3))
         bins = tuple(tuple(float(c) for c in rng.uniform(0.15, 0.45, 3)) for _ in procedure.areas)
-        return cls(table_top, fixture, tuple(procedure.areas), base_pose, tuple(parts), tuple(bin_poses), lighting, table, bins, texture)
+        return cls(table_top, fixture, tuple(procedure.areas), base_pose, tuple(parts), tuple(bin_poses), lighting, table, bins)
 
     def part_pose_assembled(self, k: int) -> Pose:
         """World pose of part ``k`` (0-based action index) once assembled."""
@@ -172,7 +164,7 @@ class Station:
                 np.array([0.0, 0.0, self.table_top_z + 0.02]),
                 np.eye(3),
                 np.array([0.75, 0.5, 0.02]),
-                Material(self.table_colour, TABLE_ID, 0.03, self.table_texture),
+                Material(self.table_colour, TABLE_ID, 0.03),
             ),
             Box(np.array([0.0, 0.0, 1.62]), np.eye(3), np.array([3.0, 3.0, 0.02]), Material((0.22, 0.22, 0.24), FLOOR_ID, 0.0)),
         ]

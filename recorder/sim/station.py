@@ -27,7 +27,7 @@ from recorder.session_writer import SessionWriter
 from recorder.sim.hand import hand_primitives
 from recorder.sim.motion import DEVIATIONS, OperatorStyle, Timeline, build_timeline, stage_of
 from recorder.sim.raycast import F32, Layer, ViewRenderer
-from recorder.sim.scene import PART_ID0, TABLE_SURFACES, Station
+from recorder.sim.scene import PART_ID0, Station
 from recorder.sim.truth import ARRAYS, array_path, truth_dir, truth_path
 
 logger = logging.getLogger(__name__)
@@ -50,7 +50,6 @@ class SimOptions:
     drop_rate: float = 0.0
     kinect_drift_ppm: float = 80.0
     segment_s: float = 1.0
-    table: str = "esd"
 
     def __post_init__(self) -> None:
         if self.deviation not in DEVIATIONS:
@@ -59,8 +58,6 @@ class SimOptions:
             raise AsmcheckError(None, f"--scale {self.scale:g}: expected a factor in 0.05..1")
         if not 0.0 <= self.drop_rate < 0.5:
             raise AsmcheckError(None, f"--drop-rate {self.drop_rate:g}: expected 0 <= rate < 0.5")
-        if self.table not in TABLE_SURFACES:
-            raise AsmcheckError(None, f"--table {self.table!r}: expected one of {', '.join(TABLE_SURFACES)}")
         if self.duration_s is not None and self.duration_s <= 0:
             raise AsmcheckError(None, f"--duration {self.duration_s:g}: expected a positive number of seconds")
 
@@ -215,7 +212,7 @@ def build_simulation(options: SimOptions, procedure: Procedure | None = None, ri
     """Plan a simulated session (scene, operator, motion, capture times) from its options."""
     procedure = load_procedure() if procedure is None else procedure
     rig = scaled_rig(default_rig() if rig is None else rig, options.scale)
-    station = Station.build(procedure, np.random.default_rng([options.seed, 2]), options.table)
+    station = Station.build(procedure, np.random.default_rng([options.seed, 2]))
     style = OperatorStyle.sample(options.operator)
     try:
         timeline = build_timeline(procedure, station, style, options.deviation, np.random.default_rng([options.seed, 3]), options.duration_s)

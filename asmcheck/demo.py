@@ -5,7 +5,7 @@
    that no model has seen.
 2. Take the models shipped in ``asmcheck/models/`` (``tools/make_demo_models.sh`` made them, from
    simulated sessions: training them takes longer than the demo may, and stage models trained on
-   the two or three sessions the demo could afford generalised poorly, README): a single YOLO stage
+   the two or three sessions the demo could afford generalise poorly): a single YOLO stage
    classifier, and the Siamese similarity model (pretrained on the simulator's motion model,
    fine-tuned on 30 analysed sessions) with its calibrated threshold.
 3. Analyse the template session and register it as the procedure's standard template.
@@ -62,7 +62,7 @@ SIMILARITY_MODEL = Path(__file__).resolve().parent / "models" / "similarity"
 SCALE, FPS = 0.5, 10.0
 
 #: MediaPipe thresholds for the simulator's rendered hand: lower presence and tracking confidence
-#: keep the landmark model tracking it (hand fused in 80% of frame sets instead of 69%, README)
+#: keep the landmark model tracking it (the hand is fused in more frame sets; docs/simulator.md)
 KEYPOINTS = (
     "settings.keypoints.detection_confidence=0.3",
     "settings.keypoints.presence_confidence=0.2",

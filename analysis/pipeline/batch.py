@@ -48,7 +48,7 @@ class SessionResult:
     reasons
         The verdict's failure reasons.
     seconds
-        Wall time of this session's analysis.
+        Wall time of the session's analysis.
     log
         ``SESSION/analysis/analyze.log``, or ``None`` if it could not be written.
     """

@@ -115,7 +115,7 @@ class SimulatedNoise:
     """How simulated true motions are made to look like fused MediaPipe keypoints of rendered sessions.
 
     The defaults follow the errors of fused, smoothed keypoints against the simulator's truth on
-    analysed sessions (README): the wrist off by about 20 mm (median), correlated over about three
+    analysed sessions: the wrist off by about 20 mm (median), correlated over about three
     frame sets, with bursts of 5-20 cm; the joints relative to the wrist off by about 25-40 mm;
     gaps without a hand of up to 10 frame sets.
 

@@ -69,7 +69,7 @@ def truth_json(session: str | Path) -> dict:
     """
     path = truth_path(session)
     if not path.is_file():
-        raise AsmcheckError(path, "missing: this session has no simulator ground truth")
+        raise AsmcheckError(path, "missing: the session has no simulator ground truth")
     return json.loads(path.read_text(encoding="utf-8"))
 
 

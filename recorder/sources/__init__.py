@@ -10,5 +10,5 @@ The interface is in :mod:`recorder.sources.base`, one module per kind of source 
 :mod:`recorder.sources.build` turns a ``--source`` text into sources. Device SDKs stay thin and
 are imported only when such a source is opened (``pyk4a`` is the ``[kinect]`` extra). Tests drive
 the device code with stand-ins that follow pyk4a's and ``cv2.VideoCapture``'s APIs; nothing in
-this package has run on a real Kinect or webcam (see the README).
+this package has run on a real Kinect or webcam (see the README's status section).
 """

@@ -125,7 +125,8 @@ DataOpt = Annotated[
     typer.Option(
         "--data",
         help="Motion data, repeatable: fpha:DIR (FPHA's Hand_pose_annotation_v1, or a folder holding it) or sessions:DIR "
-        "(analysed sessions; actions the simulator's truth marks as done with the wrong motion are their own class).",
+        "(analysed sessions; actions the simulator's truth marks as done with the wrong motion are their own class) or sim:N "
+        "(the actions of N simulated operators from the simulator's motion model, nothing rendered).",
     ),
 ]
 SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of training (other seeds show the spread between runs).")]

@@ -65,7 +65,9 @@ def record(
     station: Annotated[str, typer.Option(help="Free text naming the station, stored in session.json.")] = "",
     min_free_mb: Annotated[float, typer.Option(help="Stop cleanly when free disk space falls below this (MB).")] = 500.0,
     queue_s: Annotated[float, typer.Option(help="Writer queue per stream, seconds of frames (a slow disk drops frames beyond it).")] = 0.5,
-    depth_every: Annotated[int, typer.Option(help="Write every n-th depth frame (2: depth at 15 fps, what a 2-core x86 CPU sustains at full size).")] = 1,
+    depth_every: Annotated[
+        int, typer.Option(help="Write every n-th depth frame (3: depth at 10 fps; `asmcheck bench record` measures what a station PC sustains without drops).")
+    ] = 1,
     mjpeg_quality: Annotated[int, typer.Option(help="MJPEG quantiser of the colour streams (2 best .. 31 smallest).", min=2, max=31)] = 3,
     procedure: ProcedureOpt = None,
     rig: RigOpt = None,

@@ -1,8 +1,17 @@
-"""Shared test helpers: a small rig and small synthetic sessions (fast to write and read)."""
+"""Shared test helpers and fixtures.
+
+Helpers: a small rig and small synthetic sessions (fast to write and read). Fixtures, built once per
+test run and shared by every test file: the simulated station session (and its analysis), the simulated
+chessboard captures, and an in-process runner for the ``asmcheck`` command line.
+"""
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +22,7 @@ from recorder.rig import Camera, Rig, look_at
 from recorder.session import SessionWriter, StreamSpec
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
+SHARED_DATA = Path(os.environ.get("ASMCHECK_SHARED_DATA", REPO.parent / "shared" / "data"))  # real recordings and data sets
 
 os.environ.setdefault("YOLO_OFFLINE", "1")
 
@@ -79,6 +88,86 @@ def write_session(path: Path, n_frames: int = 40, fps: float = 30.0, segment_s: 
     return path
 
 
+def write_actions(session: Path, cuts: list[int], flags: tuple[str, ...] = ()) -> list[dict]:
+    """Give an analysed session an ``analysis/actions.json``: action k from frame set ``cuts[k - 1]`` to
+    ``cuts[k]`` (as many of the default procedure's five actions as the cuts allow), with these flags."""
+    acts = [
+        {"action": k, "name": f"action {k}", "start_set": cuts[k - 1], "end_set": cuts[k], "start_ns": 0, "end_ns": 0, "flags": []}
+        for k in range(1, len(cuts))
+    ]
+    missing = list(range(len(cuts), 6))
+    (session / "analysis" / "actions.json").write_text(json.dumps({"actions": acts, "missing": missing, "flags": list(flags)}))
+    return acts
+
+
 @pytest.fixture
 def session_dir(tmp_path: Path) -> Path:
     return write_session(tmp_path / "session")
+
+
+# --- simulated data, one of each per test run ---------------------------------------------------
+
+DETECTION = "settings.keypoints.detection_confidence=0.5"  # the simulator's rendered hands are found at 0.5
+
+
+@pytest.fixture(scope="session")
+def station_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The simulated station session every test that reads one shares: seed 4, operator 0, no deviation,
+    the default procedure and rig at 0.35 of their resolution, 5 fps with 5 % of the frames dropped (about
+    24 s, some 115 frames per camera). Read it; copy it (``shutil.copytree``) before writing into it."""
+    from recorder.sim.station import SimOptions, simulate_session
+
+    return simulate_session(tmp_path_factory.mktemp("station") / "s", SimOptions(seed=4, scale=0.35, fps=5.0, drop_rate=0.05)).path
+
+
+@dataclass(frozen=True)
+class AnalysedSession:
+    """A copy of the station session after ``run_pipeline`` with the default steps."""
+
+    path: Path
+    outcomes: list  # the StepOutcome of each step of that first run
+
+
+@pytest.fixture(scope="session")
+def analysed_session(station_session: Path, tmp_path_factory: pytest.TempPathFactory) -> AnalysedSession:
+    """The station session analysed by the default steps with ``DETECTION`` (needs the MediaPipe hand
+    model): keypoints, depth, fusion and smoothing run; without stage models the stage, action, score
+    and verdict steps skip. Read it; copy it before writing (a copy keeps its steps up to date)."""
+    from analysis.pipeline.runner import run_pipeline
+
+    path = tmp_path_factory.mktemp("analysed") / "s"
+    shutil.copytree(station_session, path)
+    return AnalysedSession(path, run_pipeline(path, overrides=[DETECTION]))
+
+
+@pytest.fixture(scope="session")
+def calibration_boards(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Simulated chessboard captures of the default rig at half resolution: 14 captures (per camera 14
+    intrinsics images and 14 synchronised poses), seed 3, 10 % of the images blurred; ``truth.json`` and
+    ``true_rig.json`` beside them."""
+    from recorder.sim.calibration import simulate_calibration
+
+    out = tmp_path_factory.mktemp("boards") / "sim"
+    simulate_calibration(out, (9, 6), 25.0, captures=14, seed=3, scale=0.5, blurred_fraction=0.1)
+    return out
+
+
+# --- the command line ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def cli() -> Callable[..., object]:
+    """Run an ``asmcheck`` command line in this process: ``cli("info", path)`` returns typer's ``Result``
+    (``exit_code``, ``stdout``, ``stderr``, ``exception``). A user error comes back as the raised
+    ``AsmcheckError`` in ``result.exception``; how the console script turns it into exit code 2 and one
+    line is the CLI edge's, tested with real processes in test_cli.py."""
+    from typer.testing import CliRunner
+
+    from asmcheck.cli import app
+
+    runner = CliRunner()
+
+    def invoke(*args: str | Path):
+        return runner.invoke(app, [str(a) for a in args])
+
+    return invoke

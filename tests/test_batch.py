@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from conftest import REPO, needs_hand_model, write_session
+from conftest import needs_hand_model, write_session
 
 from analysis.pipeline.batch import analyze_sessions, find_sessions
 from recorder.errors import SessionError
@@ -32,6 +29,7 @@ def test_find_sessions(tmp_path: Path) -> None:
 
 
 @needs_hand_model
+@pytest.mark.slow
 def test_batch_isolates_a_broken_session(tmp_path: Path) -> None:
     root = _folder(tmp_path)
     seen = []
@@ -53,13 +51,11 @@ def test_batch_isolates_a_broken_session(tmp_path: Path) -> None:
 
 
 @needs_hand_model
-def test_cli_folder_exit_code_and_lines(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_analyze_command_on_a_folder_exit_code_and_lines(tmp_path: Path, cli) -> None:
     root = _folder(tmp_path)
-    env = {**os.environ, "COLUMNS": "200"}
-    result = subprocess.run(
-        [sys.executable, "-m", "asmcheck", "analyze", str(root), "--jobs", "2"], capture_output=True, text=True, cwd=REPO, env=env, timeout=300
-    )
-    assert result.returncode == 2, result.stdout + result.stderr
+    result = cli("analyze", root, "--jobs", "2")
+    assert result.exit_code == 2, result.output
     out = result.stdout
     assert "analysing 3 sessions" in out
     assert "c-bad: error" in out and "corrupt JSON" in out

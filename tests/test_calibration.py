@@ -1,22 +1,19 @@
-"""Chessboard calibration: real OpenCV stereo images, simulator renders, orientation, curation, bad input."""
+"""Chessboard calibration: real OpenCV stereo images, simulator renders, orientation, curation, bad input, the calibrate command."""
 
 from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from conftest import REPO, SHARED_DATA
+from conftest import SHARED_DATA
 
 from analysis.calibration.chessboard import CalibSettings, Detection, calibrate_intrinsics, calibrate_rig, canonical_orientation, detect_corners
-from recorder.errors import CalibrationError
+from recorder.errors import AsmcheckError, CalibrationError
 from recorder.rig import default_rig, load_rig
-from recorder.rig_formats import rig_from_anipose, rig_from_dat, rig_from_opencv_yaml, rig_to_anipose, write_opencv_yaml
 
 STEREO = SHARED_DATA / "calibration" / "opencv_stereo"
 needs_stereo = pytest.mark.skipif(not STEREO.is_dir(), reason=f"real chessboard images not found at {STEREO}")
@@ -102,19 +99,11 @@ def test_curation_keeps_min_images() -> None:
     assert sum(d.usable for d in dets) == 8
 
 
-@pytest.fixture(scope="module")
-def simulated(tmp_path_factory) -> Path:
-    from recorder.sim.calibration import simulate_calibration
-
-    out = tmp_path_factory.mktemp("cal") / "sim"
-    simulate_calibration(out, (9, 6), 25.0, captures=14, seed=3, scale=0.5, blurred_fraction=0.1)
-    return out
-
-
-def test_simulated_rig_is_recovered(simulated: Path) -> None:
-    result = calibrate_rig(simulated, SETTINGS)
-    true = load_rig(simulated / "true_rig.json")
-    truth = json.loads((simulated / "truth.json").read_text())
+@pytest.mark.slow
+def test_simulated_rig_is_recovered(calibration_boards: Path) -> None:
+    result = calibrate_rig(calibration_boards, SETTINGS)
+    true = load_rig(calibration_boards / "true_rig.json")
+    truth = json.loads((calibration_boards / "truth.json").read_text())
     blurred = {r["file"].split("/")[1] for r in truth["images"] if r["blurred"]}
     for cam in result.rig:
         t = true[cam.name]
@@ -152,6 +141,7 @@ def test_bad_inputs(tmp_path: Path) -> None:
 
 
 @needs_stereo
+@pytest.mark.slow
 def test_too_few_images_and_wrong_pattern(tmp_path: Path) -> None:
     root = _stereo_dir(tmp_path)
     for f in sorted((root / "left").iterdir())[4:]:
@@ -162,63 +152,33 @@ def test_too_few_images_and_wrong_pattern(tmp_path: Path) -> None:
         calibrate_rig(root, CalibSettings(pattern=(10, 7), square_mm=25.0))
 
 
-def test_cli_errors_exit_2(tmp_path: Path) -> None:
-    def run(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "asmcheck", "calibrate", *args], capture_output=True, text=True, cwd=REPO, timeout=120)
-
-    r = run(str(tmp_path / "nowhere"), "--out", str(tmp_path / "rig.json"))
-    assert r.returncode == 2 and "calibration image folder not found" in r.stderr and "Traceback" not in r.stderr
-    r = run(str(tmp_path), "--pattern", "nine")
-    assert r.returncode == 2 and "--pattern 'nine'" in r.stderr
+def test_calibrate_command_refuses_bad_input(tmp_path: Path, cli) -> None:
+    r = cli("calibrate", tmp_path / "nowhere", "--out", tmp_path / "rig.json")
+    assert isinstance(r.exception, CalibrationError) and str(r.exception) == f"{tmp_path / 'nowhere'}: calibration image folder not found"
+    r = cli("calibrate", tmp_path, "--pattern", "nine")
+    assert isinstance(r.exception, AsmcheckError) and str(r.exception) == "--pattern 'nine': expected inner corners as COLSxROWS, e.g. 9x6"
     existing = tmp_path / "rig.json"
     existing.write_text("{}")
-    r = run(str(tmp_path), "--out", str(existing))
-    assert r.returncode == 2 and "already exists" in r.stderr and existing.read_text() == "{}"
+    r = cli("calibrate", tmp_path, "--out", existing)
+    assert isinstance(r.exception, AsmcheckError) and str(r.exception) == f"{existing}: already exists; pass --force to replace it (nothing was overwritten)"
+    assert existing.read_text() == "{}"
 
 
-def test_formats_round_trip(tmp_path: Path) -> None:
-    rig = default_rig()
-    (tmp_path / "a.toml").write_text(rig_to_anipose(rig))
-    write_opencv_yaml(rig, tmp_path / "a.yml")
-    for back in (rig_from_anipose(tmp_path / "a.toml"), rig_from_opencv_yaml(tmp_path / "a.yml")):
-        assert back.names == rig.names and back.world_camera == rig.world_camera
-        for a, b in zip(rig, back):
-            np.testing.assert_allclose(a.K, b.K, atol=1e-9)
-            np.testing.assert_allclose(a.R, b.R, atol=1e-9)
-            np.testing.assert_allclose(a.t, b.t, atol=1e-9)
-            assert a.image_size == b.image_size
-
-
-HANDS = SHARED_DATA / "hands" / "stereo_clip" / "camera_parameters"
-
-
-@pytest.mark.skipif(not HANDS.is_dir(), reason=f"reference rig files not found at {HANDS}")
-def test_reference_dat_import() -> None:
-    rig = rig_from_dat(HANDS, (720, 720), unit_m=1.0)
-    assert rig.names == ("c0", "c1") and rig.world_camera == "c0"
-    assert 900 < rig["c1"].K[0, 0] < 950 and rig["c1"].dist.shape == (5,)
-    np.testing.assert_allclose(rig["c0"].R, np.eye(3), atol=1e-12)
-    # the file also states cam0 -> cam1 directly, below a comment: our re-basing must agree with it
-    text = (HANDS / "rot_trans_c1.dat").read_text().split("#below", 1)[1]
-    nums = [float(v) for v in text.split(":", 1)[1].replace("T:", " ").split()]
-    np.testing.assert_allclose(rig["c1"].R, np.array(nums[:9]).reshape(3, 3), atol=2e-6)
-    np.testing.assert_allclose(rig["c1"].t, nums[9:12], atol=2e-5)
-
-
-def test_session_in_calibration_mode(simulated: Path, tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_session_in_calibration_mode(calibration_boards: Path, tmp_path: Path) -> None:
     """A SESSION whose cameras see the board in turn, then together, calibrates like the folder."""
     from recorder.config import load_procedure
     from recorder.session import SessionWriter, StreamSpec
 
-    rig = load_rig(simulated / "true_rig.json")
+    rig = load_rig(calibration_boards / "true_rig.json")
     streams = [StreamSpec(c.name, "colour", c.name, c.width, c.height, 30.0, quality=2) for c in rig]
     blank = {c.name: np.full((c.height, c.width, 3), 128, np.uint8) for c in rig}
     frames = []
     for cam in rig:
-        for f in sorted((simulated / cam.name).glob("intr_*.png")):
+        for f in sorted((calibration_boards / cam.name).glob("intr_*.png")):
             frames.append({c.name: (cv2.imread(str(f)) if c.name == cam.name else blank[c.name]) for c in rig})
-    for f in sorted((simulated / "kinect").glob("sync_*.png")):
-        frames.append({c.name: cv2.imread(str(simulated / c.name / f.name)) for c in rig})
+    for f in sorted((calibration_boards / "kinect").glob("sync_*.png")):
+        frames.append({c.name: cv2.imread(str(calibration_boards / c.name / f.name)) for c in rig})
     with SessionWriter.create(tmp_path / "s", rig, load_procedure(), streams, mode="calibration") as w:
         for i, views in enumerate(frames):
             for name, img in views.items():

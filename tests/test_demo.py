@@ -40,9 +40,10 @@ def test_check_models_names_a_missing_folder(tmp_path: Path) -> None:
         check_models(DemoConfig(similarity_model=tmp_path), print)
     lines: list[str] = []
     assert check_models(DemoConfig(), lines.append) == (STAGE_MODELS, SIMILARITY_MODEL)
-    assert len(lines) == 2
+    assert lines == [f"stage models: {STAGE_MODELS}", f"similarity model: {SIMILARITY_MODEL} (threshold {model_threshold(SIMILARITY_MODEL):g})"]
 
 
+@pytest.mark.slow
 def test_shipped_stage_model_reads_rendered_stages() -> None:
     """The shipped classifier on fresh renders (a seed and operator it never saw): the stage of most crops."""
     from analysis.stages.models import StageModels
@@ -66,6 +67,7 @@ def test_shipped_stage_model_reads_rendered_stages() -> None:
     assert right / total >= 0.75, f"{right}/{total} crops classified right"
 
 
+@pytest.mark.slow
 def test_shipped_similarity_model_tells_wrong_motions_apart() -> None:
     """On the simulator's motion model (noisy, as fused keypoints): same action done right scores above the same action done wrong."""
     from analysis.similarity.model import load_model

@@ -9,14 +9,13 @@ import sys
 import pytest
 from conftest import REPO
 
-sys.path.insert(0, str(REPO / "tools"))
-import check_env
-
 
 def test_only_headless_opencv_is_installed() -> None:
-    assert check_env.problems() == []
     import cv2
 
+    r = subprocess.run([sys.executable, str(REPO / "tools" / "check_env.py")], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert (r.returncode, r.stderr) == (0, "")
+    assert r.stdout == f"check_env: cv2 {cv2.__version__} from opencv-python-headless, GUI: NONE\n"
     assert "GUI:                           NONE" in cv2.getBuildInformation()
 
 

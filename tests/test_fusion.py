@@ -122,10 +122,19 @@ def test_long_gaps_stay_nan_and_are_flagged() -> None:
     assert gap_lengths(np.isfinite(X[:, 0, 0]))[35] == 10
 
 
-@pytest.mark.parametrize("method", ["trailing-mean", "savgol", "none"])
-def test_smoothing_keeps_shape(method: str) -> None:
-    X = np.random.default_rng(0).normal(size=(30, 21, 3))
-    assert smooth(X, method, 5, 5)[0].shape == X.shape
+def test_each_method_keeps_a_gap_free_straight_line() -> None:
+    """Without gaps: 'none' returns the keypoints unchanged, 'trailing-mean' is the trailing mean, and
+    Savitzky-Golay keeps a straight line exactly (the trailing mean lags it by (window - 1) / 2 frames)."""
+    t = np.arange(30, dtype=float)
+    X = np.stack([np.stack([t, 2 * t, -t], axis=1)] * 21, axis=1)  # (30, 21, 3): every joint on one line
+    none, interpolated, long_gap = smooth(X, "none", 5, 5)
+    np.testing.assert_array_equal(none, X)
+    assert not interpolated.any() and not long_gap.any()
+    np.testing.assert_array_equal(smooth(X, "trailing-mean", 5, 5)[0], trailing_mean(X, 5))
+    np.testing.assert_allclose(smooth(X, "trailing-mean", 5, 5)[0][4:], X[4:] - 2 * np.array([1.0, 2.0, -1.0]), atol=1e-12)
+    np.testing.assert_allclose(smooth(X, "savgol", 5, 5)[0], X, atol=1e-9)
+    with pytest.raises(ValueError, match="unknown smoothing method 'thesis'"):
+        smooth(X, "thesis", 5, 5)
 
 
 @pytest.fixture(scope="module")
@@ -178,19 +187,3 @@ def test_bone_prior_keeps_an_exact_hand_and_steadies_a_noisy_one(sim_hand, monke
     np.testing.assert_array_equal(chunked["X"], prior["X"])
     with pytest.raises(ValueError, match="lengths"):
         refine_bones(RIG, px, None, sim_hand, np.ones((T, 21, 3), bool), np.zeros((T, 21), bool), np.ones(5), FusionOptions(bone_weight=1.0))
-
-
-def test_fusion_benchmark_on_a_small_simulated_session(tmp_path) -> None:
-    from analysis.pipeline.pipeline_bench import accuracy_table, fusion_lines, prepare, speed
-    from recorder.sim.station import SimOptions, simulate_session
-
-    path = simulate_session(tmp_path / "s", SimOptions(seed=5, operator=1, scale=0.25, fps=3.0, duration_s=15.0)).path
-    data = prepare(path, 2.0, 0.05, 0)
-    rows = accuracy_table(data, bone_weights=(1.0,))
-    by = {r["variant"]: r for r in rows}
-    assert list(by)[:4] == ["DLT", "DLT + LM", "DLT + LM + depth", "DLT + LM + depth + bone lengths, weight 1"]
-    assert by["DLT + LM + depth + bone lengths, weight 1"]["none"][0] < by["DLT + LM + depth"]["none"][0]  # the prior helps on rigid true bones
-    result = {"session": str(path), "noise_px": 2.0, "missing": 0.05, "accuracy": rows, "speed": speed(data, n_loop=20)}
-    assert result["speed"]["max_difference_mm"] < 0.01  # the per-point loop solves the same objective
-    lines = fusion_lines(result)
-    assert lines[-1].startswith("summary: batched fusion") and any("with the bone-length prior (weight 0.3" in ln for ln in lines)

@@ -1,13 +1,25 @@
+"""The analysis pipeline: the runner's resume logic on one step, every step end to end on the simulated
+session and on a real clip, and the fusion benchmark."""
+
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
+from conftest import DETECTION, SHARED_DATA, needs_hand_model, small_rig, small_streams
 
+from analysis.hands.fusion import REASONS
+from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline import runner as pipeline
-from analysis.pipeline.runner import STEPS, Step, run_pipeline
+from analysis.pipeline.runner import STEPS, Step, run_pipeline, step_names
 from analysis.pipeline.sync import read_frame_sets
+from recorder.config import load_procedure
 from recorder.errors import ConfigError, SessionError
+from recorder.session import SessionWriter, open_session
+
+CLIP = SHARED_DATA / "hands" / "stereo_clip"
 
 SYNC = STEPS[:1]  # the runner's behaviour, tested on its first step alone
 
@@ -71,11 +83,6 @@ def test_failed_step_keeps_earlier_output(session_dir: Path, monkeypatch) -> Non
 
 
 def test_empty_reference_stream_is_an_error(tmp_path: Path) -> None:
-    from conftest import small_rig, small_streams
-
-    from recorder.config import load_procedure
-    from recorder.session import SessionWriter
-
     rig = small_rig()
     SessionWriter.create(tmp_path / "empty", rig, load_procedure(), small_streams(rig)).close()
     with pytest.raises(SessionError, match="has no frames"):
@@ -84,3 +91,65 @@ def test_empty_reference_stream_is_an_error(tmp_path: Path) -> None:
 
 def test_step_names() -> None:
     assert pipeline.step_names() == ["sync", "keypoints2d", "depth", "keypoints3d", "smooth", "stages", "actions", "score", "verdict"]
+
+
+@needs_hand_model
+@pytest.mark.slow
+def test_every_step_on_the_simulated_session(analysed_session, tmp_path: Path) -> None:
+    session, outcomes = analysed_session.path, analysed_session.outcomes
+    assert [o.name for o in outcomes] == step_names()
+    assert [(o.name, o.status) for o in outcomes[:5]] == [(name, "ran") for name in step_names()[:5]]
+    by = {o.name: o for o in outcomes}
+    assert by["stages"].status == "skipped" and by["stages"].reason == "no stage models (settings.stages.models; train them with `asmcheck train stages`)"
+    assert [(by[n].status, by[n].reason) for n in ("actions", "score", "verdict")] == [("skipped", "needs the stages step")] * 3
+    sets = read_frame_sets(session / "analysis" / "sync.parquet")
+    T = len(sets)
+    assert open_session(session).frame_count(sets.reference) == T  # one frame set per reference frame
+    k = read_keypoints3d(session / "analysis" / "keypoints3d.parquet")
+    np.testing.assert_array_equal(k["time_ns"], sets.time_ns)
+    assert k["X"].shape == (T, 21, 3) and k["valid"].shape == (T, 21)
+    assert set(np.unique(k["reason"])) <= set(REASONS)
+    assert np.all(np.isnan(k["X"][~k["valid"]])) and np.all(np.isfinite(k["X"][k["valid"]]))
+    assert k["valid"].any()
+    copy = tmp_path / "copy"  # a copied session keeps its steps up to date
+    shutil.copytree(session, copy)
+    again = run_pipeline(copy, overrides=[DETECTION])
+    assert all(o.status == "skipped" for o in again)
+    assert [o.reason for o in again][:5] == ["up to date"] * 5
+
+
+@needs_hand_model
+@pytest.mark.slow
+@pytest.mark.skipif(not CLIP.is_dir(), reason=f"real two-camera clip not found at {CLIP}")
+def test_real_clip_import_analyze_export(tmp_path: Path, cli) -> None:
+    session = tmp_path / "clip"
+    media = CLIP / "media"
+    r = cli("import", session, "--video", media / "cam0_test.mp4", "--video", media / "cam1_test.mp4", "--calibration", CLIP / "camera_parameters")
+    assert r.exit_code == 0, r.output
+    r = cli("analyze", session, "--set", DETECTION)
+    assert r.exit_code == 0, r.output
+    k = read_keypoints3d(session / "analysis" / "keypoints3d.parquet")
+    assert k["valid"][:, 0].mean() >= 0.95
+    assert np.nanmedian(k["reproj_px"]) <= 2.0
+    csv = tmp_path / "clip.csv"
+    r = cli("export", session, "--csv", csv)
+    assert r.exit_code == 0, r.output
+    lines = csv.read_text().splitlines()
+    header = lines[0].split(",")
+    assert header[:4] == ["set_index", "time_ns", "wrist_x_m", "wrist_y_m"] and len(header) == 2 + 63
+    assert len(lines) == 1 + len(k["X"])  # one row per frame set
+
+
+@pytest.mark.slow
+def test_fusion_benchmark_on_the_simulated_session(station_session: Path) -> None:
+    from analysis.pipeline.pipeline_bench import accuracy_table, fusion_lines, prepare, speed
+
+    data = prepare(station_session, 2.0, 0.05, 0)
+    rows = accuracy_table(data, bone_weights=(1.0,))
+    by = {r["variant"]: r for r in rows}
+    assert list(by)[:4] == ["DLT", "DLT + LM", "DLT + LM + depth", "DLT + LM + depth + bone lengths, weight 1"]
+    assert by["DLT + LM + depth + bone lengths, weight 1"]["none"][0] < by["DLT + LM + depth"]["none"][0]  # the prior helps on rigid true bones
+    result = {"session": str(station_session), "noise_px": 2.0, "missing": 0.05, "accuracy": rows, "speed": speed(data, n_loop=20)}
+    assert result["speed"]["max_difference_mm"] < 0.01  # the per-point loop solves the same objective
+    lines = fusion_lines(result)
+    assert lines[-1].startswith("summary: batched fusion") and any("with the bone-length prior (weight 0.3" in ln for ln in lines)

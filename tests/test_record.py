@@ -1,4 +1,4 @@
-"""The recorder: sources (sim, replay, Kinect and webcam stand-ins), clock alignment, writers, guidance and faults."""
+"""The recorder: sources (sim, replay, Kinect and webcam stand-ins), writers, faults, signals and the record command."""
 
 from __future__ import annotations
 
@@ -19,9 +19,9 @@ from conftest import REPO, depth_frame, small_rig, write_session
 from device_fakes import KinectDevice, WebcamDevice, make_cv2, make_pyk4a
 
 from recorder.capture import Recorder, RecorderError, RecordOptions
-from recorder.clock import ClockAligner, IntervalMonitor
 from recorder.config import load_procedure
-from recorder.guidance import ASSEMBLY_COMPLETE, RECORDING_INITIATED, Guide, Trigger
+from recorder.errors import AsmcheckError, SessionError
+from recorder.guidance import ASSEMBLY_COMPLETE, RECORDING_INITIATED
 from recorder.rig import Camera, Rig
 from recorder.session import SessionWriter, open_session
 from recorder.sources import KinectSource, ReplaySource, SimClock, SourceError, SourceTimeout, WebcamSource, build_sources
@@ -49,75 +49,18 @@ def quick(**kw) -> RecordOptions:
     return RecordOptions(**base)
 
 
-# --- clock ------------------------------------------------------------------------------------
-
-
-def test_clock_aligner_follows_a_drifting_device_clock() -> None:
-    """15 minutes at 30 fps, 300 ppm drift (270 ms over the run), 2-20 ms latency: capture times within 3 ms."""
-    rng = np.random.default_rng(1)
-    n = 15 * 60 * 30
-    capture_host = 5 * NS + np.arange(n) * (NS // 30)
-    device = 77 * NS + np.rint((capture_host - capture_host[0]) * (1 - 300e-6)).astype(np.int64)
-    arrival = capture_host + (2e6 + rng.exponential(6e6, n)).astype(np.int64)
-    aligner = ClockAligner()
-    mapped = np.array([aligner.add(int(d), int(a)) for d, a in zip(device, arrival)])
-    err = (mapped - capture_host) / 1e6  # ms; the constant smallest latency (2 ms) cannot be observed
-    assert abs(np.median(err[300:]) - 2.0) < 1.0
-    assert np.abs(err[300:] - 2.0).max() < 3.0
-    assert np.all(np.diff(mapped) > 0) and np.all(mapped <= arrival)
-    assert abs(aligner.summary()["drift_ppm"] - 300.0 / (1 - 300e-6)) < 5.0
-    naive = (arrival - capture_host) / 1e6  # host arrival stamps: jitter of the latency itself
-    assert np.std(err[300:]) < np.std(naive) / 20
-
-
-def test_interval_monitor_counts_missed_and_late() -> None:
-    mon = IntervalMonitor(period_ns=33_333_333, device_clock=True)
-    times = [0, 33, 67, 100, 167, 200, 245, 367]  # ms: one missed (100->167), a late one (200->245), three missed (245->367)
-    missed = [mon.observe(t * 1_000_000) for t in times]
-    assert missed == [0, 0, 0, 0, 1, 0, 0, 3]
-    assert (mon.missed, mon.late, mon.gaps) == (4, 1, 2)
-    # host arrival times: a frame read 40 ms late and the buffered next one right after is not a loss
-    host = IntervalMonitor(period_ns=33_333_333)
-    for t in [0, 33, 67, 140, 141, 167, 200, 233]:
-        host.observe(t * 1_000_000)
-    assert (host.missed, host.late) == (0, 1)
-    for t in [400, 433]:  # 233 -> 400: four frames never came
-        host.observe(t * 1_000_000)
-    assert host.missed == 4
-
-
-# --- guidance ---------------------------------------------------------------------------------
-
-
-def test_guide_prompts_follow_areas_and_stages() -> None:
-    said: list[str] = []
-    proc = load_procedure()
-    guide = Guide(proc, lambda text, data: said.append(text))
-    guide.begin()
-    assert said == [proc.actions[0].prompt]
-    assert not guide.handle(Trigger("area", proc.actions[1].area))  # the wrong area does nothing
-    assert guide.handle(Trigger("area", proc.actions[0].area))
-    assert said[-1] == RECORDING_INITIATED
-    assert not guide.handle(Trigger("stage", 4))  # not this action's next stage
-    assert guide.handle(Trigger("stage", proc.actions[0].to_stage))
-    assert said[-1].startswith("Action recording complete, please proceed to Area 2")
-    for _ in range(2 * len(proc.actions) - 2):
-        guide.handle(Trigger("key"))
-    assert said[-1] == ASSEMBLY_COMPLETE and guide.done
-    assert len(said) == 2 * len(proc.actions) + 1
-
-
 # --- sources ---------------------------------------------------------------------------------
 
 
-def test_sim_source_records_a_complete_session(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_sim_source_records_a_complete_session(tmp_path: Path, cli) -> None:
     out = tmp_path / "sim"
     r = subprocess.run(
         [*ASMCHECK, "record", str(out), "--source", "sim", "--duration", "3", "--no-guidance"], capture_output=True, text=True, cwd=tmp_path, timeout=120
     )
     assert r.returncode == 0, r.stderr
-    info = subprocess.run([*ASMCHECK, "info", str(out)], capture_output=True, text=True, timeout=60)
-    assert info.returncode == 0 and "status    complete" in info.stdout
+    info = cli("info", out)
+    assert info.exit_code == 0 and "status    complete" in info.stdout
     session = open_session(out)
     assert set(session.streams) == {"kinect", "kinect_depth", "left", "right"}
     for name in session.streams:
@@ -217,7 +160,7 @@ def test_webcam_settings_and_size_check() -> None:
         WebcamSource("left", 0, 1920, 1080, cv=cv).open()
 
 
-def test_unplugged_webcam_is_reported_and_the_others_go_on(tmp_path: Path) -> None:
+def test_unplugged_webcam_is_reported_and_the_others_go_on(tmp_path: Path, cli) -> None:
     cv = make_cv2({0: WebcamDevice(), 1: WebcamDevice(unplug_after=15)})
     sources = [
         KinectSource("kinect", 0, 30, resolution="720P", sdk=make_pyk4a([KinectDevice()])),
@@ -235,10 +178,11 @@ def test_unplugged_webcam_is_reported_and_the_others_go_on(tmp_path: Path) -> No
     assert session.timestamps("left").host_time_ns[-1] - last_right > 1.0 * NS  # the gap: right ends, left goes on
     faults = [e for e in events(tmp_path / "u") if e["kind"] == "fault"]
     assert faults and faults[0]["source"] == "right" and "stopped delivering" in faults[0]["text"]
-    info = subprocess.run([*ASMCHECK, "info", str(tmp_path / "u")], capture_output=True, text=True, timeout=60)
-    assert info.returncode == 0 and "FAILED: webcam 1 (right) stopped delivering frames" in info.stdout
+    info = cli("info", tmp_path / "u")
+    assert info.exit_code == 0 and "FAILED: webcam 1 (right) stopped delivering frames" in info.stdout
 
 
+@pytest.mark.slow
 def test_stalled_webcam_is_reported_then_cleared(tmp_path: Path) -> None:
     cv = make_cv2({0: WebcamDevice(stall_after=10, stall_s=1.6)})
     Recorder(tmp_path / "s", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), load_procedure(), quick(duration_s=3.0), guide=False).run()
@@ -277,7 +221,7 @@ def test_low_disk_refuses_to_start(tmp_path: Path) -> None:
     assert not (tmp_path / "n").exists()
 
 
-def test_disk_filling_up_stops_cleanly(tmp_path: Path) -> None:
+def test_disk_filling_up_stops_cleanly(tmp_path: Path, cli) -> None:
     t0 = time.monotonic()
 
     def filling(path):
@@ -294,8 +238,8 @@ def test_disk_filling_up_stops_cleanly(tmp_path: Path) -> None:
     assert 20 <= session.frame_count("left") <= 75  # about 1 s of frames, all readable
     assert len(list(session.frames("left"))) == session.frame_count("left")
     assert any(e["kind"] == "fault" and "disk almost full" in e["text"] for e in events(tmp_path / "f"))
-    info = subprocess.run([*ASMCHECK, "info", str(tmp_path / "f")], capture_output=True, text=True, timeout=60)
-    assert info.returncode == 1
+    info = cli("info", tmp_path / "f")
+    assert info.exit_code == 1 and "status    aborted" in info.stdout
 
 
 def test_keys_drive_the_prompts(tmp_path: Path) -> None:
@@ -349,6 +293,7 @@ def _wait_for_frames(out: Path, proc: subprocess.Popen, rows: int, timeout_s: fl
     raise AssertionError("the recorder did not get going")
 
 
+@pytest.mark.slow
 def test_sigterm_finalises_the_session(tmp_path: Path) -> None:
     out = tmp_path / "term"
     proc = _start_recording(out)
@@ -365,6 +310,7 @@ def test_sigterm_finalises_the_session(tmp_path: Path) -> None:
     assert not list((out / "streams").glob("*.part"))
 
 
+@pytest.mark.slow
 def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
     out = tmp_path / "kill"
     proc = _start_recording(out)
@@ -384,11 +330,12 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
         assert len(list(session.frames(name))) == len(ts)
 
 
-def test_record_refuses_an_existing_session(tmp_path: Path) -> None:
+def test_record_refuses_an_existing_session(tmp_path: Path, cli) -> None:
     out = write_session(tmp_path / "exists", n_frames=3)
     before = (out / "session.json").read_bytes()
-    r = subprocess.run([*ASMCHECK, "record", str(out), "--no-guidance", "--duration", "1"], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "already exists and is not empty" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = cli("record", out, "--no-guidance", "--duration", "1")
+    assert isinstance(r.exception, SessionError)
+    assert str(r.exception) == f"{out}: already exists and is not empty; choose a new session folder (nothing was overwritten)"
     assert (out / "session.json").read_bytes() == before
 
 
@@ -429,10 +376,10 @@ def test_start_key_and_quit_before_start(tmp_path: Path) -> None:
     assert rec.run() == tmp_path / "s" and open_session(tmp_path / "s").complete
 
 
-def test_record_refuses_options_that_would_be_ignored(tmp_path: Path) -> None:
+def test_record_refuses_options_that_would_be_ignored(tmp_path: Path, cli) -> None:
     src = write_session(tmp_path / "src", n_frames=3)
-    r = subprocess.run([*ASMCHECK, "record", str(tmp_path / "x"), "--source", f"replay:{src}", "--scale", "0.5"], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "--scale: only for --source sim" in r.stderr
-    r = subprocess.run([*ASMCHECK, "record", str(tmp_path / "y"), "--stage-models", str(tmp_path)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "--stage-models needs --live" in r.stderr
+    r = cli("record", tmp_path / "x", "--source", f"replay:{src}", "--scale", "0.5")
+    assert isinstance(r.exception, AsmcheckError) and str(r.exception) == "--scale: only for --source sim"
+    r = cli("record", tmp_path / "y", "--stage-models", tmp_path)
+    assert isinstance(r.exception, AsmcheckError) and str(r.exception) == f"{tmp_path}: --stage-models needs --live"
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

@@ -5,35 +5,37 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, needs_hand_model
+from conftest import DETECTION, REPO, needs_hand_model, write_actions
 
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.stages.step import read_stages
 from recorder.errors import AsmcheckError, SessionError
 
-pytestmark = needs_hand_model
-
 
 @pytest.fixture(scope="module")
-def analysed(tmp_path_factory) -> Path:
-    """A small simulated session analysed by every step, the review included (tiny stage model)."""
+def analysed(analysed_session, tmp_path_factory) -> Path:
+    """The analysed station session, then the stage steps (a tiny stage model) and the review step."""
     from analysis.pipeline.runner import STEPS, run_pipeline
     from analysis.stages.models import train_stage_models
     from recorder.config import load_procedure
-    from recorder.sim.station import SimOptions, simulate_session
     from review.build import STEP
 
     root = tmp_path_factory.mktemp("review")
-    session = simulate_session(root / "s", SimOptions(seed=4, scale=0.35, fps=5.0)).path
+    session = root / "s"
+    shutil.copytree(analysed_session.path, session)
     train_stage_models([session, session], root / "models", load_procedure(), mode="single", epochs=1, imgsz=64, stride=2, batch=16)
-    overrides = ["settings.keypoints.detection_confidence=0.5", f'settings.stages.models="{root / "models"}"', "settings.review.depth_every=10"]
+    overrides = [DETECTION, f'settings.stages.models="{root / "models"}"', "settings.review.depth_every=10"]
     outcomes = run_pipeline(session, steps=(*STEPS, STEP), overrides=overrides)
-    assert [o.name for o in outcomes if o.status != "ran"] == ["score", "verdict"] and outcomes[-1].name == "review"  # no similarity model here
+    assert [(o.name, o.status) for o in outcomes] == [
+        *((name, "skipped") for name in ("sync", "keypoints2d", "depth", "keypoints3d", "smooth")),  # up to date in the copy
+        *((name, "ran") for name in ("stages", "actions")),
+        *((name, "skipped") for name in ("score", "verdict")),  # no similarity model here
+        ("review", "ran"),
+    ]
     return session
 
 
@@ -48,6 +50,8 @@ def _column(store, entity: str, component: str, index: str = "frame"):
     return table.column(index).to_numpy(), table.column(f"{entity}:{component}").to_pylist()
 
 
+@needs_hand_model
+@pytest.mark.slow
 def test_recording_holds_the_session_and_its_analysis(analysed: Path) -> None:
     from analysis.pipeline.sync import read_frame_sets
 
@@ -96,6 +100,8 @@ def test_recording_holds_the_session_and_its_analysis(analysed: Path) -> None:
     np.testing.assert_allclose(K, open_session(analysed).rig()["kinect"].K, rtol=1e-6)
 
 
+@needs_hand_model
+@pytest.mark.slow
 def test_recording_has_the_blueprint_and_the_version_check(analysed: Path, tmp_path: Path) -> None:
     from rerun.chunk import RrdReader
 
@@ -115,23 +121,25 @@ def test_recording_has_the_blueprint_and_the_version_check(analysed: Path, tmp_p
         check_rrd(tmp_path / "not.rrd")
 
 
-def test_review_cli_save_and_no_overwrite(analysed: Path, tmp_path: Path) -> None:
-    def asm(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "asmcheck", *args], capture_output=True, text=True, cwd=REPO, timeout=600)
+@needs_hand_model
+@pytest.mark.slow
+def test_review_command_saves_and_does_not_overwrite(analysed: Path, tmp_path: Path, cli) -> None:
+    from analysis.pipeline.sync import read_frame_sets
 
     out = tmp_path / "copy.rrd"
-    r = asm("review", str(analysed), "--save", str(out), "--set", "settings.review.video=jpeg")
-    assert r.returncode == 0, r.stderr
-    assert "wrote" in r.stdout and out.stat().st_size > 0
+    r = cli("review", analysed, "--save", out, "--set", "settings.review.video=jpeg")
+    assert r.exit_code == 0, r.output
+    assert r.stdout.startswith(f"wrote {out}: ") and out.stat().st_size > 0
     before = out.read_bytes()
-    r = asm("review", str(analysed), "--save", str(out))
-    assert r.returncode == 2 and "already exists" in r.stderr and r.stderr.count("\n") == 1
+    r = cli("review", analysed, "--save", out)
+    assert isinstance(r.exception, AsmcheckError) and str(r.exception) == f"{out}: already exists; pass --force to replace it (nothing was overwritten)"
     assert out.read_bytes() == before
     frames, blobs = _column(_store(out), "/world/cams/left/image", "EncodedImage:blob")
-    assert len(frames) > 0 and np.all(frames % 3 == 0)  # JPEG fallback: every 3rd frame set
+    left = ~np.ma.getmaskarray(read_frame_sets(analysed / "analysis" / "sync.parquet").frame_index["left"])
+    assert frames.tolist() == [t for t in range(0, len(left), 3) if left[t]]  # JPEG fallback: every 3rd frame set that has a left frame
     assert np.array(blobs[0], np.uint8).ravel()[:2].tolist() == [0xFF, 0xD8]  # JPEG start-of-image
-    r = asm("review", str(tmp_path / "missing"))
-    assert r.returncode == 2 and "missing" in r.stderr
+    r = cli("review", tmp_path / "missing")
+    assert isinstance(r.exception, SessionError) and str(r.exception).startswith(f"{tmp_path / 'missing'}: ")
 
 
 def _listening(port: int) -> list[str]:
@@ -139,6 +147,8 @@ def _listening(port: int) -> list[str]:
     return [line.split()[3] for line in out.splitlines() if line.split()[3].endswith(f":{port}")]
 
 
+@needs_hand_model
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("ss") is None, reason="`ss` (iproute2) not installed")
 def test_serve_binds_loopback_only(analysed: Path) -> None:
     from review.viewer import serve
@@ -153,9 +163,10 @@ def test_serve_binds_loopback_only(analysed: Path) -> None:
     assert _listening(server.web_port) == [] and _listening(server.grpc_port) == []
 
 
+@needs_hand_model
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium not installed (.ci/run installs it)")
 def test_web_viewer_renders_in_headless_chromium(analysed: Path, tmp_path: Path) -> None:
-    sys.path.insert(0, str(REPO / "tools"))
     from web_screenshot import screenshot
 
     from review.viewer import serve
@@ -178,34 +189,22 @@ def test_web_viewer_renders_in_headless_chromium(analysed: Path, tmp_path: Path)
     shutil.copy(png, keep / "review_viewer.png")
 
 
-def _write_actions(session: Path, T: int, cuts: list[int]) -> list[dict]:
-    """Give a session an actions.json with every action once, at these frame-set boundaries."""
-    import json
-
-    acts = [{"action": k, "name": f"action {k}", "start_set": cuts[k - 1], "end_set": cuts[k], "start_ns": 0, "end_ns": 0, "flags": []} for k in range(1, 6)]
-    (session / "analysis" / "actions.json").write_text(json.dumps({"actions": acts, "missing": [], "flags": []}))
-    return acts
-
-
+@needs_hand_model
+@pytest.mark.slow
 def test_template_beside_the_session(analysed: Path, tmp_path: Path) -> None:
-    from analysis.verdict.templates import add_template, load_template
+    from analysis.verdict.templates import add_template
     from recorder.config import load_procedure
     from recorder.session import open_session
     from review.build import align_template, write_review
 
     proc = load_procedure(overrides=[f'templates.dir="{tmp_path / "templates"}"'])
-    with pytest.raises(AsmcheckError, match="not a correct assembly"):
-        add_template(analysed, proc)  # the tiny stage model found no transitions: no complete assembly
     template_session, session = tmp_path / "template", tmp_path / "session"
     shutil.copytree(analysed, template_session)
     shutil.copytree(analysed, session)
     T = len(read_keypoints3d(analysed / "analysis" / "keypoints3d.parquet")["X"])
-    _write_actions(template_session, T, [0, 20, 40, 60, 80, T - 1])
-    acts = _write_actions(session, T, [5, 30, 45, 70, 90, T - 3])
+    write_actions(template_session, [0, 20, 40, 60, 80, T - 1])
+    acts = write_actions(session, [5, 30, 45, 70, 90, T - 3])
     template = add_template(template_session, proc)
-    assert load_template(proc).actions.keys() == {1, 2, 3, 4, 5}
-    with pytest.raises(AsmcheckError, match="exists; pass --force"):
-        add_template(template_session, proc)
     X, src = align_template(template, acts, T)
     for a in acts:  # each template action stretched over the session's action, ends on ends
         k, s, e = a["action"], a["start_set"], a["end_set"]

@@ -122,7 +122,7 @@ def test_rig_requires_identity_world_camera() -> None:
     cam = _camera(DISTORTIONS["4"])
     with pytest.raises(ValueError, match="must have R = I"):
         Rig((cam,), "cam")
-    with pytest.raises(CalibrationError):
+    with pytest.raises(CalibrationError, match=r"^x\.json: schema_version: expected 1, got 99$"):
         rig_from_dict({"schema_version": 99, "cameras": []}, "x.json")
 
 

@@ -117,8 +117,7 @@ def test_truncated_timestamp_line_is_dropped(tmp_path: Path) -> None:
 
 _CHILD = textwrap.dedent(
     """
-    import sys, time
-    sys.path.insert(0, {tests!r})
+    import time
     from conftest import small_rig, small_streams, colour_frame, depth_frame
     from recorder.config import load_procedure
     from recorder.session import SessionWriter
@@ -139,8 +138,9 @@ _CHILD = textwrap.dedent(
 
 def test_sigkill_leaves_a_readable_incomplete_session(tmp_path: Path) -> None:
     path = tmp_path / "killed"
-    code = _CHILD.format(tests=str(REPO / "tests"), path=str(path))
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    code = _CHILD.format(path=str(path))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REPO), os.environ.get("PYTHONPATH", "")])}  # the child imports conftest
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO, env=env)
     written = 0
     deadline = time.monotonic() + 60
     try:

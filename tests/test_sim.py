@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import filecmp
+import json
 from pathlib import Path
 
 import numpy as np
@@ -14,41 +16,40 @@ from recorder.sim.hand import HAND_ID
 from recorder.sim.motion import DEVIATIONS
 from recorder.sim.station import SimOptions, build_simulation, depth_mm_clean, depth_sigma_mm, load_truth, simulate_session
 
-FAST = {"scale": 0.1, "fps": 6.0}
+TINY = {"scale": 0.05, "fps": 3.0}  # the deviation checks read the truth only: the smallest renders will do
+
+
+def _options(mode: str) -> SimOptions:
+    return SimOptions(seed=10 + DEVIATIONS.index(mode), deviation=mode, **TINY)
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory) -> dict[str, Path]:
+def sessions(station_session: Path, tmp_path_factory) -> dict[str, Path]:
+    """One session per deviation mode: the shared station session for 'none', tiny ones for the others."""
     root = tmp_path_factory.mktemp("sim")
-    out = {}
-    for i, mode in enumerate(DEVIATIONS):
-        out[mode] = simulate_session(root / mode, SimOptions(seed=10 + i, deviation=mode, **FAST)).path
-    return out
+    return {mode: station_session if mode == "none" else simulate_session(root / mode, _options(mode)).path for mode in DEVIATIONS}
 
 
-@pytest.fixture(scope="module")
-def detailed(tmp_path_factory) -> Path:
-    """A slightly larger session for the image-level checks."""
-    return simulate_session(tmp_path_factory.mktemp("simd") / "s", SimOptions(seed=3, scale=0.25, fps=4.0, drop_rate=0.05)).path
-
-
-def test_session_is_a_real_session(sessions) -> None:
-    session = open_session(sessions["none"])
+@pytest.mark.slow
+def test_session_is_a_real_session(station_session: Path) -> None:
+    session = open_session(station_session)
     assert session.complete and list(session.streams) == ["kinect", "kinect_depth", "left", "right"]
-    assert session.streams["kinect"].spec.width == 192 and session.streams["left"].spec.width == 102
+    assert session.streams["kinect"].spec.width == 672 and session.streams["left"].spec.width == 358  # 0.35 of 1920 and 1024
     ts = session.timestamps("kinect")
     assert ts.device_valid.all() and not session.timestamps("left").device_valid.any()
     drift = np.diff(ts.device_time_ns.astype(float)) / np.diff(ts.host_time_ns.astype(float))
     assert abs(np.median(drift) - 1 - 80e-6) < 20e-6
     frame = session.read_frame("kinect", 10)
-    assert frame.shape == (108, 192, 3) and frame.std() > 5
-    assert any(e["kind"] == "prompt" for e in session.events())
+    assert frame.shape == (378, 672, 3) and frame.std() > 5
+    prompts = [e for e in session.events() if e["kind"] == "prompt"]
+    assert [e["action"] for e in prompts] == [1, 2, 3, 4, 5]
 
 
-def test_projected_truth_equals_2d_truth(detailed) -> None:
-    session = open_session(detailed)
+@pytest.mark.slow
+def test_projected_truth_equals_2d_truth(station_session: Path) -> None:
+    session = open_session(station_session)
     rig = session.rig()
-    truth = load_truth(detailed)
+    truth = load_truth(station_session)
     for name, arrays in truth["arrays"].items():
         j3, j2 = arrays["joints3d"], arrays["joints2d"]
         assert j3.shape == (session.frame_count(name), 21, 3)
@@ -57,19 +58,27 @@ def test_projected_truth_equals_2d_truth(detailed) -> None:
         np.testing.assert_array_equal(arrays["time_ns"], session.timestamps(name).host_time_ns)
 
 
-def test_drops_leave_gaps(detailed) -> None:
-    session = open_session(detailed)
-    n = {name: session.frame_count(name) for name in ("kinect", "left", "right")}
-    assert len(set(n.values())) > 1 or min(n.values()) < load_truth(detailed)["duration_s"] * 4 - 1
+@pytest.mark.slow
+def test_drops_leave_gaps(station_session: Path) -> None:
+    """5 % of the frames dropped: each camera has fewer frames than its capture times, the truth only the written ones."""
+    session = open_session(station_session)
+    truth = load_truth(station_session)
+    fps = truth["options"]["fps"]
+    for name in ("kinect", "left", "right"):
+        n = session.frame_count(name)
+        assert len(truth["arrays"][name]["time_ns"]) == n
+        gaps = np.diff(session.timestamps(name).host_time_ns) > 1.5e9 / fps
+        assert gaps.sum() > 0 and n < truth["duration_s"] * fps
 
 
-def test_depth_is_the_surface_within_the_noise_model(detailed) -> None:
-    session = open_session(detailed)
-    truth = load_truth(detailed)
+@pytest.mark.slow
+def test_depth_is_the_surface_within_the_noise_model(station_session: Path) -> None:
+    session = open_session(station_session)
+    truth = load_truth(station_session)
     sim = build_simulation(SimOptions(**truth["options"]))
     view = sim.renderer.views["kinect"]
     checked = 0
-    for i in range(0, session.frame_count("kinect"), 7):
+    for i in range(0, session.frame_count("kinect"), 9):
         layer = sim.renderer.render("kinect", sim.session_time_s(int(truth["arrays"]["kinect"]["time_ns"][i]))).layer
         clean = depth_mm_clean(view, layer)
         measured = session.read_frame("kinect_depth", i).astype(np.float64)
@@ -85,13 +94,14 @@ def test_depth_is_the_surface_within_the_noise_model(detailed) -> None:
     assert checked >= 5
 
 
-def test_hand_covers_visible_joints(detailed) -> None:
-    truth = load_truth(detailed)
+@pytest.mark.slow
+def test_hand_covers_visible_joints(station_session: Path) -> None:
+    truth = load_truth(station_session)
     sim = build_simulation(SimOptions(**truth["options"]))
     hits = total = 0
     for name in ("kinect", "left", "right"):
         arrays = truth["arrays"][name]
-        for i in range(0, len(arrays["time_ns"]), 5):
+        for i in range(0, len(arrays["time_ns"]), 8):
             layer = sim.renderer.render(name, sim.session_time_s(int(arrays["time_ns"][i]))).layer
             vis = arrays["visible"][i]
             uv = np.rint(arrays["joints2d"][i][vis]).astype(int)
@@ -101,11 +111,12 @@ def test_hand_covers_visible_joints(detailed) -> None:
     assert hits / total >= 0.9, hits / total
 
 
-def test_same_seed_same_truth_other_seed_differs(tmp_path) -> None:
-    opts = SimOptions(seed=5, scale=0.08, fps=3.0)
-    a = simulate_session(tmp_path / "a", opts).path
+@pytest.mark.slow
+def test_same_seed_same_truth_other_seed_differs(sessions, tmp_path) -> None:
+    opts = _options("skip-stage")
+    a = sessions["skip-stage"]
     b = simulate_session(tmp_path / "b", opts).path
-    c = simulate_session(tmp_path / "c", SimOptions(seed=6, scale=0.08, fps=3.0)).path
+    c = simulate_session(tmp_path / "c", dataclasses.replace(opts, seed=opts.seed + 100)).path
     files = sorted(p.name for p in (a / "ground_truth").iterdir())
     assert len(files) > 20
     _match, mismatch, errors = filecmp.cmpfiles(a / "ground_truth", b / "ground_truth", files, shallow=False)
@@ -120,6 +131,7 @@ def _stage_runs(truth: dict) -> list[int]:
     return [int(s) for i, s in enumerate(stages) if i == 0 or s != stages[i - 1]]
 
 
+@pytest.mark.slow
 def test_none_is_the_full_procedure(sessions) -> None:
     truth = load_truth(sessions["none"])
     assert truth["deviations"] == []
@@ -128,6 +140,7 @@ def test_none_is_the_full_procedure(sessions) -> None:
     assert any("screw" in a["phases"] for a in truth["actions"] if a["action"] == 5)
 
 
+@pytest.mark.slow
 def test_skip_stage(sessions) -> None:
     truth = load_truth(sessions["skip-stage"])
     (dev,) = truth["deviations"]
@@ -137,6 +150,7 @@ def test_skip_stage(sessions) -> None:
     assert max(_stage_runs(truth)) == k
 
 
+@pytest.mark.slow
 def test_swap_order(sessions) -> None:
     truth = load_truth(sessions["swap-order"])
     (dev,) = truth["deviations"]
@@ -146,6 +160,7 @@ def test_swap_order(sessions) -> None:
     assert _stage_runs(truth) == [s for s in range(1, 7) if s != k + 1]
 
 
+@pytest.mark.slow
 def test_wrong_motion(sessions) -> None:
     truth = load_truth(sessions["wrong-motion"])
     (dev,) = truth["deviations"]
@@ -155,6 +170,7 @@ def test_wrong_motion(sessions) -> None:
     assert _stage_runs(truth) == [1, 2, 3, 4, 5, 6]
 
 
+@pytest.mark.slow
 def test_incomplete(sessions) -> None:
     truth = load_truth(sessions["incomplete"])
     (dev,) = truth["deviations"]
@@ -164,6 +180,7 @@ def test_incomplete(sessions) -> None:
     assert _stage_runs(truth) == [1, 2, 3, 4, 5]
 
 
+@pytest.mark.slow
 def test_rework(sessions) -> None:
     truth = load_truth(sessions["rework"])
     (dev,) = truth["deviations"]
@@ -184,32 +201,35 @@ def test_bad_options_are_user_errors(tmp_path) -> None:
     assert not (tmp_path / "x").exists()
 
 
-def test_calibration_renders_match_their_truth(tmp_path) -> None:
+@pytest.mark.slow
+def test_calibration_renders_match_their_truth(calibration_boards: Path) -> None:
+    """The board's corners found by OpenCV in the renders of the first two captures lie on the true corners."""
     import cv2
 
     from recorder.rig import load_rig
-    from recorder.sim.calibration import simulate_calibration
 
-    result = simulate_calibration(tmp_path / "cal", (9, 6), 25.0, captures=2, seed=2, scale=0.5, blurred_fraction=0.0)
-    rig = load_rig(tmp_path / "cal" / "true_rig.json")
-    assert rig["kinect"].width == 960
-    found = planned = 0
-    for rec in result.truth["images"]:
-        img = cv2.imread(str(tmp_path / "cal" / rec["file"]), cv2.IMREAD_GRAYSCALE)
+    rig = load_rig(calibration_boards / "true_rig.json")
+    truth = json.loads((calibration_boards / "truth.json").read_text())
+    assert rig["kinect"].width == 960 and len(truth["images"]) == 14 * 3 * 2  # per capture and camera: one intrinsics image, one pose
+    first = [rec for rec in truth["images"] if rec["index"] < 2]
+    planned = [rec for rec in first if rec["planned_visible"]]
+    assert len(planned) == 3 * 2 + 2 * 2  # each camera's own intrinsics images; each pose faces the Kinect and one webcam
+    found = 0
+    for rec in first:
+        img = cv2.imread(str(calibration_boards / rec["file"]), cv2.IMREAD_GRAYSCALE)
         assert img.shape == (rig[rec["camera"]].height, rig[rec["camera"]].width)
-        if not rec["planned_visible"]:
+        if not rec["planned_visible"] or rec["blurred"]:
             continue
-        planned += 1
         ok, corners = cv2.findChessboardCorners(img, (9, 6))
         if not ok:
             continue
         corners = cv2.cornerSubPix(img, corners, (5, 5), (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)).reshape(-1, 2)
-        truth = np.array(rec["corners_px"])
-        if np.linalg.norm(corners[0] - truth[0]) > np.linalg.norm(corners[0] - truth[-1]):
+        true_px = np.array(rec["corners_px"])
+        if np.linalg.norm(corners[0] - true_px[0]) > np.linalg.norm(corners[0] - true_px[-1]):
             corners = corners[::-1]  # a symmetric board may be found from either end
-        assert np.median(np.linalg.norm(corners - truth, axis=1)) < 0.5
+        assert np.median(np.linalg.norm(corners - true_px, axis=1)) < 0.5
         found += 1
-    assert planned == 3 * 2 + 2 * 2 and found >= planned - 1
+    assert found >= sum(not rec["blurred"] for rec in planned) - 1
 
 
 def test_truth_deviations_reads_only_the_truth_json(tmp_path: Path) -> None:

@@ -2,52 +2,25 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, SHARED_DATA
+from conftest import SHARED_DATA
+from motion_fakes import motion, write_fpha
 
 from analysis.similarity.features import Normalisation, best_threshold, draw_pairs, dtw_distance, features, pair_metrics, resample
-from analysis.similarity.motion_data import FPHA_TO_MEDIAPIPE, Motion, load_fpha, read_fpha_skeleton
+from analysis.similarity.motion_data import load_fpha, read_fpha_skeleton
 from recorder.errors import AsmcheckError
 
 FPHA = SHARED_DATA / "fpha"
 
 
-def _hand(rng: np.random.Generator) -> np.ndarray:
-    """A plausible static right hand ``(21, 3)`` metres (wrist at the origin, fingers along +x)."""
-    base = np.zeros((21, 3))
-    for f, y in enumerate((-0.03, -0.015, 0.0, 0.015, 0.03)):
-        for k in range(4):
-            base[1 + 4 * f + k] = [0.03 + 0.02 * k + (0.04 if k and f else 0.0), y, 0.0]
-    return base + rng.normal(0, 0.001, base.shape)
-
-
-def _motion(kind: int, T: int, rng: np.random.Generator, subject: str = "S") -> Motion:
-    """Class 0: the hand moves along x; class 1: it circles in the y-z plane."""
-    t = np.linspace(0, 1, T)[:, None]
-    path = np.hstack([0.2 * t, 0 * t, 0 * t]) if kind == 0 else np.hstack([0 * t, 0.1 * np.sin(2 * np.pi * t), 0.1 * np.cos(2 * np.pi * t)])
-    joints = _hand(rng)[None] + path[:, None, :] + rng.normal(0, 0.002, (T, 21, 3))
-    return Motion(joints + np.array([0.1, 0.2, 0.5]), f"action{kind}", subject, "synthetic")
-
-
-def _write_fpha(root: Path, motions: list[Motion]) -> None:
-    inverse = np.argsort(FPHA_TO_MEDIAPIPE)
-    for i, m in enumerate(motions):
-        d = root / "Hand_pose_annotation_v1" / m.subject / m.action / str(i)
-        d.mkdir(parents=True)
-        fpha = m.joints[:, inverse] * 1000.0
-        rows = np.hstack([np.arange(len(fpha))[:, None], fpha.reshape(len(fpha), 63)])
-        np.savetxt(d / "skeleton.txt", rows, fmt=["%04d"] + ["%.4f"] * 63)
-
-
 def test_fpha_reader_maps_joints_and_units(tmp_path: Path, caplog) -> None:
     rng = np.random.default_rng(0)
-    motions = [_motion(k % 2, 30, rng, subject=f"Subject_{1 + k // 4}") for k in range(8)]
-    _write_fpha(tmp_path, motions)
+    motions = [motion(k % 2, 30, rng, subject=f"Subject_{1 + k // 4}") for k in range(8)]
+    write_fpha(tmp_path, motions)
     empty = tmp_path / "Hand_pose_annotation_v1" / "Subject_1" / "action0" / "99"
     empty.mkdir()
     (empty / "skeleton.txt").write_text("")
@@ -74,7 +47,7 @@ def test_real_fpha_hand_has_plausible_bones() -> None:
 
 def test_normalisation_invariances() -> None:
     rng = np.random.default_rng(1)
-    m = _motion(1, 40, rng).joints
+    m = motion(1, 40, rng).joints
     norm = Normalisation()
     f, mask = features(m, norm)
     assert f.shape == (norm.frames, 63) and mask.all()
@@ -113,14 +86,15 @@ def test_dtw_pairs_and_metrics() -> None:
     assert pair_metrics(np.array([0.5, 0.5]), np.array([1, 0]), 0.4)["auc"] == 0.5
 
 
+@pytest.mark.slow
 def test_training_learns_and_the_saved_model_scores_the_same(tmp_path: Path) -> None:
     import dataclasses
 
     from analysis.similarity.model import ModelConfig, load_model, save_model, score_pairs, train
 
     rng = np.random.default_rng(3)
-    train_m = [_motion(k % 2, int(rng.integers(25, 45)), rng) for k in range(40)]
-    val_m = [_motion(k % 2, int(rng.integers(25, 45)), rng) for k in range(16)]
+    train_m = [motion(k % 2, int(rng.integers(25, 45)), rng) for k in range(40)]
+    val_m = [motion(k % 2, int(rng.integers(25, 45)), rng) for k in range(16)]
     cfg = dataclasses.replace(ModelConfig(), epochs=4, pairs_per_epoch=256, d_model=32, ff=64)
     result = train(train_m, val_m, cfg, seed=0)
     assert result.val["accuracy"] >= 0.9 and len(result.history) == 4
@@ -133,26 +107,26 @@ def test_training_learns_and_the_saved_model_scores_the_same(tmp_path: Path) -> 
     assert (tmp_path / "m" / "model.safetensors").read_bytes()[:8] != b"\x80\x02\x8a\x0a"  # not a pickle
 
 
-def test_train_and_eval_similarity_commands(tmp_path: Path) -> None:
-    def asm(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "asmcheck", *args], capture_output=True, text=True, cwd=REPO, timeout=600)
-
+@pytest.mark.slow
+def test_train_and_eval_similarity_commands(tmp_path: Path, cli) -> None:
     rng = np.random.default_rng(4)
-    _write_fpha(tmp_path / "fpha", [_motion(k % 2, 30, rng, subject=f"Subject_{1 + k // 10}") for k in range(30)])
-    r = asm("train", "similarity", "--data", f"fpha:{tmp_path / 'fpha'}", "--out", str(tmp_path / "model"), "--epochs", "2")
-    assert r.returncode == 0, r.stderr
-    assert (tmp_path / "model" / "model.json").exists()
-    r = asm("eval", "similarity", "--model", str(tmp_path / "model"), "--data", f"fpha:{tmp_path / 'fpha' / 'Hand_pose_annotation_v1'}", "--pairs", "50")
-    assert r.returncode == 0, r.stderr
+    write_fpha(tmp_path / "fpha", [motion(k % 2, 30, rng, subject=f"Subject_{1 + k // 10}") for k in range(30)])
+    r = cli("train", "similarity", "--data", f"fpha:{tmp_path / 'fpha'}", "--out", tmp_path / "model", "--epochs", "2")
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tmp_path / "model" / "model.json").read_text())
+    assert meta["config"]["epochs"] == 2
+    r = cli("eval", "similarity", "--model", tmp_path / "model", "--data", f"fpha:{tmp_path / 'fpha' / 'Hand_pose_annotation_v1'}", "--pairs", "50")
+    assert r.exit_code == 0, r.output
     first = r.stdout.splitlines()[0]
     assert first.startswith("accuracy: ") and 0.0 <= float(first.split()[1]) <= 1.0 and "DTW" in r.stdout
-    r = asm("bench", "similarity", "--model", str(tmp_path / "model"), "--data", f"fpha:{tmp_path / 'fpha'}", "--pairs", "40")
-    assert r.returncode == 0, r.stderr
+    r = cli("bench", "similarity", "--model", tmp_path / "model", "--data", f"fpha:{tmp_path / 'fpha'}", "--pairs", "40")
+    assert r.exit_code == 0, r.output
     assert r.stdout.splitlines()[-1].startswith("similarity: ") and "DTW baseline" in r.stdout
-    r = asm("eval", "similarity", "--data", f"fpha:{tmp_path / 'nowhere'}")
-    assert r.returncode == 2 and "not a folder" in r.stderr
+    r = cli("eval", "similarity", "--data", f"fpha:{tmp_path / 'nowhere'}")
+    assert isinstance(r.exception, AsmcheckError) and str(r.exception) == f"{tmp_path / 'nowhere'}: not a folder"
 
 
+@pytest.mark.slow
 def test_simulated_motions_follow_the_simulator_truth() -> None:
     """sim:N motions: one per executed action, cut around grasp..release, noisy, wrong-motion actions labelled apart."""
     from analysis.similarity.motion_data import SimulatedNoise, load_data, parse_data_spec, simulated_motions

@@ -54,6 +54,7 @@ def test_short_stages_are_sampled_more_densely() -> None:
     assert stage_strides(np.zeros(10, int), 3) == {}
 
 
+@pytest.mark.slow
 def test_dense_and_even_sampling_of_a_session(tiny_sessions) -> None:
     even = session_samples(tiny_sessions[0], 3, 6)
     dense = session_samples(tiny_sessions[0], 3, 6, "dense")
@@ -82,6 +83,7 @@ class LeftOrRight:
         return logits.softmax(dim=1), logits
 
 
+@pytest.mark.slow
 def test_test_time_flip_averages_each_crop_and_its_mirror_image() -> None:
     models = StageModels.__new__(StageModels)  # the loaded state of a group with one cell over stages 2-4 (no weights file needed)
     models.task, models.n_stages, models.models = "classify", 6, {3: (LeftOrRight(), [2, 3, 4])}
@@ -119,6 +121,7 @@ def tiny_sessions(tmp_path_factory) -> list[Path]:
     return [simulate_session(root / f"s{i}", SimOptions(seed=30 + i, operator=i, scale=0.2, fps=2.0)).path for i in range(2)]
 
 
+@pytest.mark.slow
 def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_path: Path) -> None:
     proc = load_procedure()
     assert {s.stage for s in session_samples(tiny_sessions[0], 1, 6)} == {1, 2, 3, 4, 5, 6}
@@ -196,6 +199,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(tiny_sessions, tmp_pat
     assert not (tmp_path / "y").exists()
 
 
+@pytest.mark.slow
 def test_cells_start_from_the_base_models_weights() -> None:
     from types import SimpleNamespace
 
@@ -414,6 +418,7 @@ def test_frame_sets_between_samples_take_the_nearest() -> None:
         nearest_sample(np.array([], int), 4)
 
 
+@pytest.mark.slow
 def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     import torch
 
@@ -443,6 +448,7 @@ def test_stages_step_and_eval_run(tiny_sessions, tmp_path: Path) -> None:
     assert any(not torch.equal(a[k], b[k]) for k in a)  # the seed reaches ultralytics (initialisation, batch order)
 
 
+@pytest.mark.slow
 def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path) -> None:
     from analysis.stages.evaluation import evaluate_session, summarise
     from analysis.stages.models import letterbox
@@ -470,6 +476,7 @@ def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path)
     assert not (tmp_path / "x").exists()  # refused before anything is written
 
 
+@pytest.mark.slow
 def test_labels_from_an_engineers_csv(tiny_sessions, tmp_path: Path) -> None:
     import shutil
 

@@ -1,6 +1,6 @@
-"""Screenshot a web page in headless Chromium over the DevTools protocol (for the Rerun web viewer).
+"""Test helper: screenshot a web page in headless Chromium over the DevTools protocol (for the Rerun web viewer).
 
-    python tools/web_screenshot.py URL OUT.png [--wait-s 150] [--settle-s 20] [--size 1600x1000]
+    python tests/web_screenshot.py URL OUT.png [--wait-s 150] [--settle-s 20] [--size 1600x1000]
 
 Chromium (Debian's ``chromium``) runs with SwiftShader for WebGL, bound to 127.0.0.1 for its
 debugging port, with a throw-away profile. The page is loaded, then the script waits until the

@@ -1,0 +1,64 @@
+"""Action segmentation: each action from its stage transition and the hand's visits to the work areas."""
+
+from __future__ import annotations
+
+from assembly_fakes import ENDS, PROC, REWORK, TIME_NS, correct_palm, forward, skip_palm, swap_palm, transitions
+
+from analysis.verdict.actions import segment_actions
+
+
+def _rows(acts: dict) -> list[tuple]:
+    return [(a["action"], a["start_set"], a["end_set"], a["start_from"], a["flags"]) for a in acts["actions"]]
+
+
+def test_a_correct_assembly_starts_each_action_when_the_hand_enters_its_area() -> None:
+    acts = segment_actions(PROC, forward(ENDS), correct_palm(), TIME_NS)
+    assert _rows(acts) == [(a.id, (0 if k == 0 else ENDS[k - 1]) + 10, ENDS[k], f"hand entered area {a.area}", []) for k, a in enumerate(PROC.actions)]
+    assert acts["missing"] == [] and acts["flags"] == []
+    assert [a["end_ns"] for a in acts["actions"]] == [int(TIME_NS[e]) for e in ENDS]
+
+
+def test_a_skipped_action_shows_as_a_visit_to_the_next_area_first() -> None:
+    """Action 3 never done: the stage model follows the parts it sees, so every later action is one early."""
+    acts = segment_actions(PROC, forward([40, 80, 120, 160]), skip_palm(), TIME_NS)
+    assert _rows(acts) == [
+        (1, 10, 40, "hand entered area 1", []),
+        (2, 50, 80, "hand entered area 2", []),
+        (3, 80, 120, "end of previous action", ["hand went to area 4 (action 4's part) before area 3"]),
+        (4, 120, 160, "end of previous action", ["hand went to area 5 (action 5's part) before area 4"]),
+    ]
+    assert acts["missing"] == [5]
+    assert acts["flags"] == [
+        "action 5 never completed",
+        "action 3 hand went to area 4 (action 4's part) before area 3",
+        "action 4 hand went to area 5 (action 5's part) before area 4",
+    ]
+
+
+def test_swapped_actions_show_as_a_visit_to_the_later_area_first() -> None:
+    acts = segment_actions(PROC, forward(ENDS), swap_palm(), TIME_NS)
+    assert _rows(acts)[1:3] == [
+        (2, 70, 80, "hand entered area 2", ["hand went to area 3 (action 3's part) before area 2"]),
+        (3, 80, 120, "end of previous action", []),
+    ]
+    assert acts["flags"] == ["action 2 hand went to area 3 (action 3's part) before area 2"]
+
+
+def test_rework_repeats_the_action_after_the_backward_step() -> None:
+    acts = segment_actions(PROC, transitions(REWORK), None, TIME_NS)  # no hand: every action starts where the one before ended
+    assert [(a["action"], a["start_set"], a["end_set"], a["flags"]) for a in acts["actions"]] == [
+        (1, 0, 40, []),
+        (2, 40, 80, []),
+        (2, 100, 130, ["repeated"]),
+        (3, 130, 170, []),
+        (4, 170, 200, []),
+        (5, 200, 220, []),
+    ]
+    assert all(a["start_from"] == "end of previous action" for a in acts["actions"])
+    assert acts["flags"] == ["stage went back 3 -> 2 at frame set 100 (rework)", "action 2 repeated"]
+
+
+def test_an_incomplete_assembly_misses_its_last_action() -> None:
+    acts = segment_actions(PROC, forward(ENDS[:4]), correct_palm(), TIME_NS)
+    assert [a["action"] for a in acts["actions"]] == [1, 2, 3, 4]
+    assert acts["missing"] == [5] and acts["flags"] == ["action 5 never completed"]

@@ -21,11 +21,13 @@ def test_calibration_capture_saves_one_set_per_still_pose(calibration_boards: Pa
     rig = load_rig(calibration_boards / "true_rig.json")
     truth = json.loads((calibration_boards / "truth.json").read_text())
     blurred = {Path(r["file"]).name for r in truth["images"] if r["blurred"]}
-    poses = [p.name for p in sorted((calibration_boards / "kinect").glob("sync_*.png")) if p.name not in blurred][:4]  # four sharp poses
+    sharp = [p.name for p in sorted((calibration_boards / "kinect").glob("sync_*.png")) if p.name not in blurred]
+    views = {p: sum(find_board(cv2.imread(str(calibration_boards / cam.name / p)), (9, 6)) is not None for cam in rig) for p in sharp}
+    # three poses the board is found in two views of (saved), one it is not (skipped)
+    poses = [p for p in sharp if views[p] >= 2][:3] + [p for p in sharp if views[p] < 2][:1]
+    expected = sum(views[p] >= 2 for p in poses)
+    assert expected == 3 and len(poses) == 4, views
     images = {cam.name: [cv2.imread(str(calibration_boards / cam.name / p)) for p in poses] for cam in rig}
-    seen = [sum(find_board(images[c][k], (9, 6)) is not None for c in images) for k in range(len(poses))]
-    expected = sum(s >= 2 for s in seen)
-    assert expected >= 2, seen
     # a session in which each pose is held still for one second
     session_path = tmp_path / "held"
     with SessionWriter.create(session_path, rig, load_procedure(), [_spec(cam) for cam in rig], mode="calibration") as writer:

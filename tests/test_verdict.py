@@ -80,4 +80,4 @@ def test_incomplete_fails_with_the_missing_stage_and_action() -> None:
 def test_stage_jump_is_a_skip() -> None:
     steps = [*forward([40, 80]), {"set_index": 120, "confirmed_index": 129, "from": 3, "to": 5, "kind": "forward"}]
     report = decide(PROC, steps, {"actions": [], "missing": []}, {"actions": []}, TIME_S)
-    assert "stage jumped 3 -> 5 at 12.0 s: stage 4 skipped" in _reasons(report)
+    assert _reasons(report) == ["stage jumped 3 -> 5 at 12.0 s: stage 4 skipped", "the assembly ended at stage 5 of 6: stage 6 never reached"]

@@ -2,7 +2,8 @@
 
 Helpers: a small rig and small synthetic sessions (fast to write and read). Fixtures, built once per
 test run and shared by every test file: the simulated station session (and its analysis), the simulated
-chessboard captures, and an in-process runner for the ``asmcheck`` command line.
+chessboard captures, two tiny sessions with the stage models trained on them, and an in-process runner
+for the ``asmcheck`` command line.
 """
 
 from __future__ import annotations
@@ -151,6 +152,54 @@ def calibration_boards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("boards") / "sim"
     simulate_calibration(out, (9, 6), 25.0, captures=14, seed=3, scale=0.5, blurred_fraction=0.1)
     return out
+
+
+# --- tiny stage models, trained once per test run -----------------------------------------------
+
+TINY_TRAINING = {"imgsz": 64, "stride": 2, "batch": 16}  # 64 px crops of every 2nd labelled frame, batches of 16
+
+
+@pytest.fixture(scope="session")
+def tiny_sessions(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Two tiny simulated sessions for stage models (seeds 30 and 31, operators 0 and 1, 0.2 of the
+    default resolution, 2 fps): the first trains, the second validates. Read them; copy one
+    (``shutil.copytree``) before writing into it."""
+    from recorder.sim.station import SimOptions, simulate_session
+
+    root = tmp_path_factory.mktemp("stages")
+    return [simulate_session(root / f"s{i}", SimOptions(seed=30 + i, operator=i, scale=0.2, fps=2.0)).path for i in range(2)]
+
+
+@dataclass(frozen=True)
+class TrainedModels:
+    """A stage model folder trained on ``tiny_sessions``."""
+
+    path: Path
+    manifest: dict  # what ``train_stage_models`` returned
+
+
+@pytest.fixture(scope="session")
+def tiny_single_model(tiny_sessions: list[Path], tmp_path_factory: pytest.TempPathFactory) -> TrainedModels:
+    """A single classifier of the six stages trained offline on ``tiny_sessions``: 1 epoch, ``TINY_TRAINING``,
+    seed 0. Read it; never write into its folder."""
+    from analysis.stages.training import train_stage_models
+
+    out = tmp_path_factory.mktemp("stage_models") / "single"
+    return TrainedModels(out, train_stage_models(tiny_sessions, out, load_procedure(), mode="single", epochs=1, **TINY_TRAINING))
+
+
+@pytest.fixture(scope="session")
+def tiny_group_model(tiny_sessions: list[Path], tiny_single_model: TrainedModels, tmp_path_factory: pytest.TempPathFactory) -> TrainedModels:
+    """A group (one cell per stage, each over its neighbours) started from ``tiny_single_model``: 1 epoch
+    per cell, ``TINY_TRAINING``, the other stages' images as well (``cell_images="all"``). Read it; never
+    write into its folder."""
+    from analysis.stages.training import train_stage_models
+
+    out = tmp_path_factory.mktemp("stage_models") / "group"
+    manifest = train_stage_models(
+        tiny_sessions, out, load_procedure(), mode="group", base_model=tiny_single_model.path, cell_epochs=1, cell_images="all", **TINY_TRAINING
+    )
+    return TrainedModels(out, manifest)
 
 
 # --- the command line ---------------------------------------------------------------------------

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 from assembly_fakes import ENDS, PROC, REWORK, TIME_NS, correct_palm, forward, skip_palm, swap_palm, transitions
 
-from analysis.verdict.actions import segment_actions
+from analysis.verdict.actions import in_area, segment_actions
 
 
 def _rows(acts: dict) -> list[tuple]:
@@ -62,3 +63,25 @@ def test_an_incomplete_assembly_misses_its_last_action() -> None:
     acts = segment_actions(PROC, forward(ENDS[:4]), correct_palm(), TIME_NS)
     assert [a["action"] for a in acts["actions"]] == [1, 2, 3, 4]
     assert acts["missing"] == [5] and acts["flags"] == ["action 5 never completed"]
+
+
+def test_actions_from_transitions_and_the_hand() -> None:
+    T = 200
+    time_ns = np.arange(T) * 33_333_333
+    palm = np.full((T, 3), np.nan)
+    area2 = np.array(PROC.area(2).center_m) - [0.0, 0.0, 0.08]  # 8 cm above bin 2
+    palm[60:70] = area2
+    assert in_area(palm[60:61], PROC.area(2)).all() and not in_area(palm[:1], PROC.area(2)).any()
+    changes = [
+        {"set_index": 50, "from": 1, "to": 2},
+        {"set_index": 90, "from": 2, "to": 3},
+        {"set_index": 120, "from": 3, "to": 2},  # rework: the part is taken out again
+        {"set_index": 150, "from": 2, "to": 3},
+    ]
+    result = segment_actions(PROC, changes, palm, time_ns)
+    acts = result["actions"]
+    assert [(a["action"], a["start_set"], a["end_set"]) for a in acts] == [(1, 0, 50), (2, 60, 90), (2, 120, 150)]
+    assert acts[1]["start_from"] == "hand entered area 2" and acts[0]["start_from"] == "end of previous action"
+    assert acts[2]["flags"] == ["repeated"]
+    assert result["missing"] == [3, 4, 5]
+    assert any("went back 3 -> 2" in f for f in result["flags"]) and any("action 5 never completed" in f for f in result["flags"])

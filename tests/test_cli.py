@@ -50,6 +50,7 @@ def test_info_runs() -> None:
     assert "analysis steps: sync" in result.stdout
 
 
+@pytest.mark.slow
 def test_analyze_and_info_on_a_session(tmp_path: Path) -> None:
     session = write_session(tmp_path / "s", n_frames=20)
     result = run("analyze", str(session))
@@ -77,6 +78,7 @@ def test_stream_file_missing(tmp_path: Path) -> None:
     _one_line_error(run("info", str(session)), str(session / "streams" / "left-000000.mkv"), "stream file missing")
 
 
+@pytest.mark.slow
 def test_unknown_config_key(tmp_path: Path) -> None:
     proc = tmp_path / "proc.toml"
     text = (REPO / "recorder" / "default_procedure.toml").read_text().replace("depth_weight = 0.2", "depth_wieght = 0.2")
@@ -85,6 +87,7 @@ def test_unknown_config_key(tmp_path: Path) -> None:
     _one_line_error(run("info", "--set", "settings.smoothing.windw=3"), "unknown key 'settings.smoothing.windw'")
 
 
+@pytest.mark.slow
 def test_wrong_type(tmp_path: Path) -> None:
     proc = tmp_path / "proc.toml"
     text = (REPO / "recorder" / "default_procedure.toml").read_text().replace("n_stable = 10", 'n_stable = "ten"')

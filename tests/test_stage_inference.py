@@ -98,14 +98,13 @@ def test_soft_onsets_weigh_the_views_probabilities() -> None:
     T = p.shape[1]
     index = np.stack(np.broadcast_arrays(np.arange(3)[:, None], np.arange(T)[None, :]), axis=-1)  # (V, T, 2)
     onsets = {}
-    for onset in ("soft", "fit", "run"):
+    for onset in ("soft", "run"):
         settings = dataclasses.replace(StageSettings(), onset=onset, tolerance=0, tta="none")
         tl, _ = infer(_TableModels("single", {0: p}), index, np.ones((3, T), bool), np.arange(T), T, settings)
         assert [(t["from"], t["to"], t["confirmed_index"]) for t in tl.transitions] == [(1, 2, 29)]
         onsets[onset] = tl.transitions[0]["set_index"]
-    # the votes fit every onset from 16 to 20 equally (none for 1 or 2), their middle is 18; the
-    # probabilities of a stage beyond 1 (0.3, then 0.9) place the change at 16
-    assert onsets == {"soft": 16, "fit": 18, "run": 20}
+    # the probabilities of a stage beyond 1 (0.3, then 0.9) place the change at 16; the stable run starts at 20
+    assert onsets == {"soft": 16, "run": 20}
     assert toward(1, True, {0: p[0, 15]}) == pytest.approx(0.3) and toward(3, False, {0: p[0, 15]}) == pytest.approx(0.7)
     # a group: the mean over the two cells that know both stages of the question
     cells = {2: np.eye(6)[[1]] * 0.6 + np.eye(6)[[2]] * 0.4, 3: np.eye(6)[[2]] * 0.2 + np.eye(6)[[3]] * 0.8, 4: np.eye(6)[[3]] * 0.5 + np.eye(6)[[2]] * 0.5}

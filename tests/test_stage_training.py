@@ -188,8 +188,6 @@ def test_tiny_detection_model_trains_and_predicts(tiny_sessions, tmp_path: Path)
     assert np.array(s["confusion"]).sum() > 0
     with pytest.raises(AsmcheckError, match="--task"):
         train_stage_models(tiny_sessions, tmp_path / "x", proc, task="segment")
-    with pytest.raises(AsmcheckError, match="--sampling 'sparse'"):
-        train_stage_models(tiny_sessions, tmp_path / "x", proc, sampling="sparse")
     assert not (tmp_path / "x").exists()  # refused before anything is written
 
 

@@ -154,6 +154,7 @@ def test_spread_values_leaves_other_options_alone() -> None:
         ("calibrate", "export", "{tmp}/rig.json", "--format", "matlab", "--out", "{tmp}/O"),
         ("train", "stages", "--sessions", "{tmp}/A", "--out", "{tmp}/O", "--from-single"),
         ("simulate", "session", "{tmp}/OUT", "--table", "wood"),
+        ("train", "stages", "--sessions", "{tmp}/A", "--out", "{tmp}/O", "--sampling", "dense"),
     ],
 )
 def test_bad_choices_and_removed_options_are_usage_errors(args, tmp_path: Path) -> None:

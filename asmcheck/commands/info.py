@@ -17,7 +17,7 @@ OPENCV_DISTS = ("opencv-python-headless", "opencv-python", "opencv-contrib-pytho
 
 
 def info(
-    session: Annotated[Path | None, typer.Argument(help="Describe this SESSION folder instead of the installation.", show_default=False)] = None,
+    session: Annotated[Path | None, typer.Argument(help="Describe a SESSION folder instead of the installation.", show_default=False)] = None,
     procedure: ProcedureOpt = None,
     rig: RigOpt = None,
     settings: SetOpt = None,

@@ -119,7 +119,7 @@ RigOpt = Annotated[
 ]
 PatternOpt = Annotated[str, typer.Option(help="Inner corners of the chessboard, COLSxROWS (9x6: a board of 10 x 7 squares).")]
 SquareOpt = Annotated[float, typer.Option(help="Edge of one chessboard square, mm.")]
-DeviceOpt = Annotated[str, typer.Option(help="Training device: cpu, or cuda / cuda:0 on a machine with an NVIDIA GPU (many times faster).")]
+DeviceOpt = Annotated[str, typer.Option(help="Training device: cpu, or cuda / cuda:0 where an NVIDIA GPU is installed (many times faster).")]
 DataOpt = Annotated[
     list[str],
     typer.Option(

@@ -107,7 +107,8 @@ class StageSettings:
     consensus: Literal["all", "majority", "mean"] = _setting(
         "mean",
         "how the views' stages make one: mean (default, by measurement), the stage read from the views' mean probabilities, so one confident "
-        "view outweighs two hesitant ones; majority, more than half of the views agree (one occluded view no longer blocks a transition); "
+        "view outweighs two hesitant ones; majority, more than half of the views agree (one occluded view no longer blocks a transition, "
+        "and one view that is confidently wrong, e.g. a hand over the part, cannot outvote two: for models whose confidence is poorly calibrated); "
         "all, every view agrees (thesis)",
     )
     models: str = _setting("", "folder written by `asmcheck train stages` (relative paths: to the working directory); empty: no stage step")
@@ -410,21 +411,32 @@ def upgrade_renamed(data: dict[str, Any], path: Path) -> None:
         if new_leaf in table:
             raise ConfigError(path, f"{old} and {new} are both set: {old} is the old name of {new}; keep only {new}")
         table[new_leaf] = table.pop(leaf)
-        log.warning("%s: %s is now called %s (the old name still loads; rename it in the file)", path, old, new)
+        log.warning("%s: %s is now called %s (the old name still loads)", path, old, new)
     for (key, old_value), new_value in RENAMED_VALUES.items():
         table, leaf = _table(data, key)
         if table is not None and table.get(leaf) == old_value:
             table[leaf] = new_value
-            log.warning("%s: %s = %r is now called %r (the old value still loads; rename it in the file)", path, key, old_value, new_value)
+            log.warning("%s: %s = %r is now called %r (the old value still loads)", path, key, old_value, new_value)
+
+
+def upgrade_renamed_override(key: str, value: Any) -> tuple[str, Any]:
+    """A ``--set KEY=VALUE`` in today's names (an old key or value still works, with a warning)."""
+    if key in RENAMED_KEYS:
+        log.warning("--set %s: now called %s (the old name still works)", key, RENAMED_KEYS[key])
+        key = RENAMED_KEYS[key]
+    if (key, value) in RENAMED_VALUES:
+        log.warning("--set %s=%s: the value is now called %r (the old value still works)", key, value, RENAMED_VALUES[key, value])
+        value = RENAMED_VALUES[key, value]
+    return key, value
 
 
 def procedure_from_dict(data: Mapping[str, Any], path: str | Path = "<procedure>", overrides: Sequence[str] = ()) -> Procedure:
     """Validate parsed TOML (plus ``KEY=VALUE`` overrides) into a :class:`Procedure`."""
     path = Path(path)
     merged = _deep_copy(dict(data))
-    for text in overrides:
-        _apply_override(merged, *parse_override(text))
     upgrade_renamed(merged, path)
+    for text in overrides:
+        _apply_override(merged, *upgrade_renamed_override(*parse_override(text)))
     proc = _build(Procedure, merged, "", path)
     if proc.schema_version != PROCEDURE_SCHEMA_VERSION:
         raise ConfigError(path, f"schema_version: expected {PROCEDURE_SCHEMA_VERSION}, got {proc.schema_version}")

@@ -89,11 +89,6 @@ class Camera:
         return (self.width, self.height)
 
     @property
-    def projection_matrix(self) -> np.ndarray:
-        """``(3, 4)`` matrix ``K @ [R | t]`` (distortion not included)."""
-        return self.K @ np.hstack([self.R, self.t[:, None]])
-
-    @property
     def cam_from_world(self) -> np.ndarray:
         """``(4, 4)`` homogeneous transform, world to camera frame."""
         out = np.eye(4)

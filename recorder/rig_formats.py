@@ -49,7 +49,7 @@ def _kind(name: str, rgbd: tuple[str, ...]) -> str:
 
 
 def rig_to_anipose(rig: Rig, unit_m: float = 0.001) -> str:
-    """TOML in aniposelib's ``CameraGroup.dump`` layout: ``[cam_N]`` with name, size, matrix,
+    """TOML with aniposelib's ``CameraGroup.dump`` keys: ``[cam_N]`` with name, size, matrix,
     distortions, rotation (Rodrigues vector, world to camera), translation (in file units)."""
     data: dict = {
         f"cam_{i}": {

@@ -166,11 +166,6 @@ class SessionWriter:
         logger.info("session %s: recording %s", path, ", ".join(names))
         return cls(path, meta, states)
 
-    @property
-    def stream_names(self) -> tuple[str, ...]:
-        """Names of the streams being written."""
-        return tuple(self._streams)
-
     def write(self, stream: str, image: np.ndarray, host_time_ns: int, device_time_ns: int | None = None) -> int:
         """Append one frame to a stream and return its frame index.
 

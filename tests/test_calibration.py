@@ -112,7 +112,7 @@ def test_simulated_rig_is_recovered(calibration_boards: Path) -> None:
         assert abs(cam.K[0, 0] / t.K[0, 0] - 1) < 0.005 and abs(cam.K[1, 1] / t.K[1, 1] - 1) < 0.005
         angle = np.degrees(np.arccos(np.clip((np.trace(cam.R @ t.R.T) - 1) / 2, -1, 1)))
         assert angle < 0.2, (cam.name, angle)
-        assert np.linalg.norm(cam.t - t.t) < 0.004, (cam.name, cam.t - t.t)  # half-scale renders; full scale: see README
+        assert np.linalg.norm(cam.t - t.t) < 0.004, (cam.name, cam.t - t.t)  # half-scale renders
         rejected = result.report["cameras"][cam.name]["rejected"]
         for r in rejected:
             if r["reason"].startswith("blurred"):

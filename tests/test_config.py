@@ -106,6 +106,22 @@ def test_renamed_keys_and_values_still_load_with_a_warning(tmp_path: Path, caplo
     assert "fusion" not in procedure_to_toml(proc).split("[settings.stages]")[1].split("[")[0]
 
 
+def test_old_names_and_overrides_in_either_spelling(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    def old_names(d: dict) -> None:
+        d["settings"]["stages"]["fusion"] = d["settings"]["stages"].pop("combine")
+        d["settings"]["smoothing"]["method"] = "thesis"
+
+    old_file = _write(tmp_path, old_names)  # e.g. the procedure.toml of a session recorded before the rename
+    proc = load_procedure(old_file, ["settings.stages.combine=active", "settings.smoothing.method=savgol"])
+    assert (proc.settings.stages.combine, proc.settings.smoothing.method) == ("active", "savgol")
+    with caplog.at_level("WARNING", logger="recorder.config"):
+        proc = load_procedure(None, ["settings.stages.fusion=active", "settings.smoothing.method=thesis"])
+    assert (proc.settings.stages.combine, proc.settings.smoothing.method) == ("active", "trailing-mean")
+    messages = [r.getMessage() for r in caplog.records]
+    assert "--set settings.stages.fusion: now called settings.stages.combine (the old name still works)" in messages
+    assert "--set settings.smoothing.method=thesis: the value is now called 'trailing-mean' (the old value still works)" in messages
+
+
 def test_old_and_new_name_together_are_refused(tmp_path: Path) -> None:
     path = _write(tmp_path, lambda d: d["settings"]["stages"].update(fusion="active"))
     with pytest.raises(ConfigError, match=r"settings\.stages\.fusion and settings\.stages\.combine are both set"):

@@ -34,7 +34,11 @@ def train_stages(
     sessions: Annotated[list[Path], sessions_option("Sessions with stage labels (or the simulator's truth); the last --val of them validate.")],
     out: Annotated[Path, typer.Option(help="New folder for the models and manifest.json.")],
     mode: Annotated[
-        StageMode, typer.Option(help="group (one model per stage over k-1, k, k+1: the thesis's YOLO group) or single (one model over every stage).")
+        StageMode,
+        typer.Option(
+            help="group (one model per stage over k-1, k, k+1: the thesis's YOLO group, the steadiest timeline) or single "
+            "(one model over every stage: trains in about a third of the time, and is the start for --base-model)."
+        ),
     ] = StageMode.group,
     epochs: Annotated[
         int | None,

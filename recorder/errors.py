@@ -42,3 +42,7 @@ class CalibrationError(AsmcheckError):
 
 class SessionError(AsmcheckError):
     """A SESSION folder is missing, corrupt or lacks a stream file."""
+
+
+class ModelError(AsmcheckError):
+    """A model folder or weights file is missing, malformed, unsafe to read or does not fit its network."""

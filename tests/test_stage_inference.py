@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from conftest import HAVE_HAND_MODEL, TrainedModels
 
-from analysis.stages.models import StageModels, cells
+from analysis.stages.model_files import cells
+from analysis.stages.models import StageModels
 from recorder.config import load_procedure
 
 

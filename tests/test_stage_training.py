@@ -134,7 +134,7 @@ def test_tiny_group_trains_offline_and_loads_weights_only(
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "manifest.json").write_text('{"mode": "single", "task": "classify", "imgsz": 128, "stages": 6, "roi": {"margin_m": 0.015, "height_m": 0.1}}')
-    with pytest.raises(AsmcheckError, match="does not describe a single model's weights"):
+    with pytest.raises(AsmcheckError, match=re.escape("manifest.json: cells: Field required")):
         train_stage_models(tiny_sessions, tmp_path / "y", proc, mode="group", base_model=broken)
     assert not (tmp_path / "y").exists()
 

@@ -119,7 +119,7 @@ def read_keypoints3d(path: Path, all_hands: bool = False) -> dict[str, np.ndarra
 def run_fusion(ctx: StepContext) -> list[str]:
     """The ``keypoints3d`` step."""
     kp = keypoints2d.load(ctx.analysis_dir / keypoints2d.OUTPUT)
-    depth = np.load(ctx.analysis_dir / depth_step.OUTPUT)["depth_mm"]
+    depth = np.load(ctx.analysis_dir / depth_step.OUTPUT, allow_pickle=False)["depth_mm"]
     views = [str(v) for v in kp["views"]]
     rig = reorder_rig(ctx.session.rig(), views)
     s = ctx.procedure.settings

@@ -4,7 +4,9 @@ Encoder (shared by both inputs): a linear embedding of the 63 features to ``d_mo
 ``sqrt(d_model)``, sinusoidal positions, Transformer encoder layers, mean pooling over the valid
 frames. Pair head: ``[fA; fB; |fA - fB|; fA * fB]``, a LayerNorm, an MLP to one logit, trained with
 ``BCEWithLogitsLoss`` and Adam. A model folder holds ``model.safetensors`` (weights) and
-``model.json`` (configuration, normalisation, threshold and metrics).
+``model.json`` (configuration, normalisation, threshold and metrics). :func:`load_model` checks
+``model.json`` against its schema (:class:`SavedModel`) and the weights' names and shapes against the
+network it describes before loading them; the weights are read with safetensors (nothing unpickled).
 """
 
 from __future__ import annotations
@@ -14,14 +16,16 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError, field_validator, model_validator
 
+from analysis.model_checks import check_fits, read_state_dict, schema_problem, shapes
 from analysis.similarity.features import THESIS_NORMALISATION, Normalisation, batch_features, best_threshold, draw_pairs, pair_metrics, resample
 from analysis.similarity.motion_data import Motion
-from recorder.errors import AsmcheckError
+from recorder.errors import AsmcheckError, ModelError
 
 logger = logging.getLogger(__name__)
 
@@ -245,12 +249,6 @@ def _config_to_json(c: ModelConfig) -> dict:
     return asdict(c)
 
 
-def _config_from_json(d: dict) -> ModelConfig:
-    d = dict(d)
-    d["normalisation"] = Normalisation(**d["normalisation"])
-    return ModelConfig(**d)
-
-
 def save_model(folder: Path, result: TrainResult, extra: dict | None = None) -> None:
     """Write ``model.safetensors`` and ``model.json`` into a new folder."""
     from safetensors.torch import save_file
@@ -288,24 +286,66 @@ class SimilarityModel:
         return score_pairs(self.network, motions, pairs, self.config.normalisation)
 
 
-def load_model(folder: Path) -> SimilarityModel:
-    """Load a model folder (weights from safetensors: no pickle)."""
-    from safetensors.torch import load_file
+class SavedModel(BaseModel):
+    """``model.json`` of a model folder: what :func:`load_model` needs. Other keys (metrics, history,
+    the data it learnt from) are kept as written."""
 
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    config: ModelConfig
+    threshold: float
+    actions: list[str]
+    classes_head: bool = False
+
+    @field_validator("config", mode="before")
+    @classmethod
+    def _known_keys(cls, value: object) -> object:
+        """Every key of the configuration and its normalisation is one :class:`ModelConfig` knows."""
+        if isinstance(value, dict):
+            unknown = sorted(set(value) - {f.name for f in fields(ModelConfig)})
+            norm = value.get("normalisation")
+            if isinstance(norm, dict):
+                unknown += sorted(f"normalisation.{k}" for k in set(norm) - {f.name for f in fields(Normalisation)})
+            if unknown:
+                raise ValueError(f"unknown keys {', '.join(unknown)}")
+        return value
+
+    @model_validator(mode="after")
+    def _buildable(self) -> SavedModel:
+        """Sizes a network can have: positive, ``d_model`` even (sinusoidal positions) and a multiple of ``heads``."""
+        c = self.config
+        sizes = {"d_model": c.d_model, "heads": c.heads, "layers": c.layers, "ff": c.ff, "normalisation.frames": c.normalisation.frames}
+        if min(sizes.values()) < 1:
+            raise ValueError("config: " + ", ".join(f"{k} {v}" for k, v in sizes.items() if v < 1) + ": expected positive sizes")
+        if c.d_model % 2 or c.d_model % c.heads:
+            raise ValueError(f"config: d_model {c.d_model} with heads {c.heads}: expected an even d_model, a multiple of heads")
+        if self.classes_head and not self.actions:
+            raise ValueError("classes_head: an action-class head needs the actions")
+        return self
+
+
+def load_model(folder: Path) -> SimilarityModel:
+    """Load a model folder: ``model.json`` checked, then the weights read with safetensors (no pickle) and
+    checked by name and shape against the network it describes."""
     folder = Path(folder)
     path = folder / CONFIG
+    if not folder.is_dir():
+        raise ModelError(folder, "not a folder: expected a folder written by `asmcheck train similarity`")
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise AsmcheckError(path, "missing: not a folder written by `asmcheck train similarity`") from None
-    except json.JSONDecodeError as exc:
-        raise AsmcheckError(path, f"not valid JSON ({exc})") from None
-    config = _config_from_json(meta["config"])
-    net = build_network(config, len(meta["actions"]) if meta.get("classes_head") else 0)
+        raise ModelError(path, "missing: not a folder written by `asmcheck train similarity`") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelError(path, f"not valid JSON ({exc})") from None
     try:
-        state = load_file(str(folder / WEIGHTS))
-    except FileNotFoundError:
-        raise AsmcheckError(folder / WEIGHTS, "missing") from None
+        saved = SavedModel.model_validate(meta)
+    except ValidationError as exc:
+        raise ModelError(path, schema_problem(exc)) from None
+    c = saved.config
+    net = build_network(c, len(saved.actions) if saved.classes_head else 0)
+    weights = folder / WEIGHTS
+    state = read_state_dict(weights)
+    check_fits(weights, state, shapes(net), f"the network of {CONFIG} (d_model {c.d_model}, ff {c.ff}, {c.layers} layers)")
     net.load_state_dict(state)
     net.eval()
-    return SimilarityModel(net, config, float(meta["threshold"]), meta)
+    return SimilarityModel(net, c, saved.threshold, meta)

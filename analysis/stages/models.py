@@ -1,75 +1,43 @@
-"""Assembly-stage models (thesis 3.2.3): the cells of a mode, and a trained folder loaded for prediction.
+"""Assembly-stage models (thesis 3.2.3) loaded for prediction: a trained single model or group.
 
-Two modes: ``single``, one model over all stages; ``group``, one model per stage k over stages
-k-1, k, k+1 (two at the ends; :func:`cells`). A trained folder (:mod:`analysis.stages.training`)
-holds ``manifest.json`` and one state dict per cell; :class:`StageModels` rebuilds the networks from
-ultralytics' packaged configurations (:data:`TASKS`) and runs them on the fixture crops
-(classification) or whole frames (detection) of :mod:`analysis.stages.datasets`.
+:class:`StageModels` reads a folder written by :mod:`analysis.stages.training`, checked by
+:mod:`analysis.stages.model_files` (its manifest before any weight, each weights file's tensors
+against the network ultralytics' packaged configuration builds), and runs the networks on the
+fixture crops (classification) or whole frames (detection) of :mod:`analysis.stages.datasets`.
 """
 
 from __future__ import annotations
 
-import json
-import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from analysis.stages.datasets import crop, fixture_roi, letterbox
+from analysis.stages.model_files import load_cell, read_manifest
 from recorder.config import Procedure
-from recorder.errors import AsmcheckError
 from recorder.rig import Camera
 
 if TYPE_CHECKING:
     import torch
 
-MANIFEST = "manifest.json"
-MODES = ("single", "group")
-TASKS = {"classify": "yolov8n-cls.yaml", "detect": "yolov8s.yaml"}  # ultralytics' packaged model configurations
 TTA = ("flip", "none")  # test-time augmentation of :meth:`StageModels.scores`
-
-
-def cells(n_stages: int, mode: str) -> dict[int, list[int]]:
-    """Model id -> the stages it classifies: one model (id 0) over all, or per stage k its k-1, k, k+1."""
-    if mode == "single":
-        return {0: list(range(1, n_stages + 1))}
-    return {k: [s for s in (k - 1, k, k + 1) if 1 <= s <= n_stages] for k in range(1, n_stages + 1)}
 
 
 class StageModels:
     """A trained single model or group, loaded for batched prediction (classification or detection)."""
 
     def __init__(self, folder: Path) -> None:
-        import torch
-        from ultralytics.nn.tasks import ClassificationModel, DetectionModel
-
-        logging.getLogger("ultralytics").setLevel(logging.WARNING)  # it announces every model it builds (set after its import configures it)
-
         folder = Path(folder)
-        path = folder / MANIFEST
-        try:
-            self.manifest = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise AsmcheckError(path, "missing: not a folder written by `asmcheck train stages`") from None
-        self.imgsz = int(self.manifest["imgsz"])
-        if "roi" not in self.manifest:
-            raise AsmcheckError(path, "has no crop box ('roi'): written by an older asmcheck; train the models again")
-        self.margin_m = float(self.manifest["roi"]["margin_m"])
-        self.height_m = float(self.manifest["roi"]["height_m"])
-        self.mode = self.manifest["mode"]
-        self.n_stages = int(self.manifest["stages"])
-        self.task = self.manifest["task"]
-        if self.task not in TASKS:
-            raise AsmcheckError(path, f"task {self.task!r}: expected one of {', '.join(TASKS)}")
-        build = ClassificationModel if self.task == "classify" else DetectionModel
-        self.models: dict[int, tuple[object, list[int]]] = {}
-        for cell, info in self.manifest["cells"].items():
-            net = build(self.manifest["base"], nc=len(info["classes"]), verbose=False)
-            state = torch.load(folder / info["file"], map_location="cpu", weights_only=True)
-            net.load_state_dict(state)
-            net.eval()
-            self.models[int(cell)] = (net, info["classes"])
+        spec = read_manifest(folder)
+        self.manifest = spec.model_dump()  # the training record as written (metrics, sessions), cells keyed by id
+        self.imgsz = spec.imgsz
+        self.margin_m = spec.roi.margin_m
+        self.height_m = spec.roi.height_m
+        self.mode = spec.mode
+        self.n_stages = spec.stages
+        self.task = spec.task
+        self.models: dict[int, tuple[object, list[int]]] = {cell: (load_cell(folder, spec, cell), info.classes) for cell, info in spec.cells.items()}
 
     def roi(self, camera: Camera, procedure: Procedure) -> tuple[int, int, int, int]:
         """The crop box of the classifiers, for ``camera``."""

@@ -2,17 +2,18 @@
 
 Train/val are split by session, never by frame (neighbouring frames are near-duplicates). Two modes:
 ``single``, one model over all stages; ``group``, one model per stage k over stages k-1, k, k+1 (two
-at the ends; :func:`analysis.stages.models.cells`). Models are built from ultralytics' packaged
+at the ends; :func:`analysis.stages.model_files.cells`). Models are built from ultralytics' packaged
 ``yolov8n-cls.yaml`` (nothing is downloaded), trained offline on the CPU, and saved as plain state
 dicts loaded with ``torch.load(weights_only=True)``; a group is one folder with ``manifest.json``
-(read back by :class:`analysis.stages.models.StageModels`).
+(read back by :class:`analysis.stages.models.StageModels`). Starting weights (``weights``, a base
+model's folder) are read as tensors only and checked against the packaged network
+(:mod:`analysis.stages.model_files`): no file of the user's reaches ultralytics' loader, which unpickles.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import pickle
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -20,7 +21,7 @@ from pathlib import Path
 
 from analysis.stages.datasets import ROI_HEIGHT_M, ROI_MARGIN_M, balance_classes, cell_items, check_cell_images, detection_cell, write_images
 from analysis.stages.labels import session_samples
-from analysis.stages.models import MANIFEST, MODES, TASKS, cells
+from analysis.stages.model_files import MANIFEST, MODES, TASKS, cells, load_cell, read_manifest, starting_weights
 from analysis.stages.ultralytics_env import set_ultralytics_env, start_from, ultralytics_config_dir
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
@@ -70,8 +71,11 @@ def train_stage_models(
     The last ``val_sessions`` sessions are the validation set. ``task`` ``classify`` trains
     ``yolov8n-cls`` on fixture crops; ``detect`` trains ``yolov8s`` (the thesis's choice) on whole
     frames with a box around the workpiece labelled with the stage (needs known boxes: simulated
-    sessions). A ``group`` with ``base_model`` (a folder of a trained single classifier of the
-    same task, size and crop box) starts every cell from its weights and trains it for
+    sessions). ``weights``: a state dict of the task's packaged network (``.safetensors``, or a ``.pt``
+    that torch's weights-only loader reads) every model starts from, its class layer too where the
+    number of classes is the model's (:func:`analysis.stages.model_files.starting_weights`). A
+    ``group`` with ``base_model`` (a folder of a trained single classifier of the same task, size and
+    crop box) starts every cell from its weights and trains it for
     ``cell_epochs``: each cell then specialises features learnt from every stage's images, and
     (classify) its class layer starts from the single model's rows of its stages. ``seed`` is ultralytics' training seed (training is
     deterministic for one seed; the spread between seeds is a measure of what a comparison can tell).
@@ -80,7 +84,8 @@ def train_stage_models(
     after it. Every ``stride``-th frame of every view is an image. ``epochs`` defaults to
     :data:`DEFAULT_EPOCHS` of the mode: a group's cells with all images see 1.4 times the images per
     epoch, and 8 epochs keep the group within 20 minutes on a 2-core x86 CPU
-    (docs/experiments.md).
+    (docs/experiments.md). ``progress(done, total)`` is called once the inputs are checked (0 done)
+    and after every cell.
     """
     if mode not in MODES:
         raise AsmcheckError(None, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -97,12 +102,15 @@ def train_stage_models(
         raise AsmcheckError(None, "--base-model starts the cells of a group: use it with --mode group")
     epochs, cell_images = training_defaults(mode, epochs, cell_images)
     n_stages = len(procedure.stages)
+    start = None if weights is None else starting_weights(Path(weights), task)
     given = None if base_model is None else _load_base(Path(base_model), task, imgsz, margin_m, height_m, n_stages)
     plan = cells(n_stages, mode)
     train_s = [s for p in sessions[:-val_sessions] for s in session_samples(p, stride, n_stages)]
     val_s = [s for p in sessions[-val_sessions:] for s in session_samples(p, stride, n_stages)]
     if task == "detect" and not any(s.box is not None for s in train_s):
         raise AsmcheckError(None, "--task detect needs workpiece boxes, which only simulated sessions have; use --task classify")
+    if progress is not None:
+        progress(0, len(plan))  # the inputs are checked: training starts
     out.mkdir(parents=True, exist_ok=True)
     manifest = {
         "task": task,
@@ -144,7 +152,9 @@ def train_stage_models(
                 target = str(data)
             else:
                 target = str(detection_cell(data, stages, mine))
-            model = YOLO(str(weights) if weights is not None else TASKS[task])
+            model = YOLO(TASKS[task])  # the packaged configuration: never a user's file, which ultralytics would unpickle
+            if start is not None:
+                model.add_callback("on_pretrain_routine_end", start_from(start))
             if init is not None:
                 model.add_callback("on_pretrain_routine_end", start_from(*init))
             t0 = time.perf_counter()
@@ -183,24 +193,12 @@ def train_stage_models(
 
 def _load_base(folder: Path, task: str, imgsz: int, margin_m: float, height_m: float, n_stages: int) -> tuple[dict, list[int]]:
     """The state dict and class stages of a trained single model that group cells start from; it must
-    see what they see (task, input size, crop box, stages)."""
-    import torch
-
-    path = folder / MANIFEST
-    try:
-        m = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
-        raise AsmcheckError(path, f"cannot be read as a model manifest ({e}): --base-model needs a folder from `asmcheck train stages --mode single`") from None
+    see what they see (task, input size, crop box, stages). The folder is checked as any model folder
+    (:func:`analysis.stages.model_files.read_manifest`)."""
+    m = read_manifest(folder)
     want = {"mode": "single", "task": task, "imgsz": imgsz, "stages": n_stages, "roi": {"margin_m": margin_m, "height_m": height_m}}
-    wrong = [f"{k} {m.get(k)!r} (expected {v!r})" for k, v in want.items() if m.get(k) != v]
+    have = {"mode": m.mode, "task": m.task, "imgsz": m.imgsz, "stages": m.stages, "roi": m.roi.model_dump()}
+    wrong = [f"{k} {have[k]!r} (expected {v!r})" for k, v in want.items() if have[k] != v]
     if wrong:
-        raise AsmcheckError(path, "--base-model does not match this training: " + ", ".join(wrong))
-    try:
-        info = m["cells"]["0"]
-        classes = [int(c) for c in info["classes"]]
-        state = torch.load(folder / info["file"], map_location="cpu", weights_only=True)
-    except (KeyError, TypeError, ValueError) as e:
-        raise AsmcheckError(path, f"does not describe a single model's weights ({type(e).__name__}: {e})") from None
-    except (OSError, RuntimeError, pickle.UnpicklingError) as e:
-        raise AsmcheckError(folder / info["file"], f"cannot be loaded as weights ({e})") from None
-    return state, classes
+        raise AsmcheckError(folder / MANIFEST, "--base-model does not match this training: " + ", ".join(wrong))
+    return load_cell(folder, m, 0).state_dict(), m.cells[0].classes

@@ -20,23 +20,25 @@ logger = logging.getLogger(__name__)
 HEAD = "model.9.linear."  # yolov8n-cls's class layer: weight (classes, 1280), bias (classes,)
 
 
-def start_from(state: dict, classes: list[int]) -> Callable:
+def start_from(state: dict, classes: list[int] | None = None) -> Callable:
     """An ultralytics callback that copies ``state`` (a state dict, e.g. the single model's, whose class
     layer's rows are ``classes``) into the model being trained: every tensor whose name and shape
     match, and of the class layer the rows of the stages the new model classifies. A cell of a group
-    then starts as the single model restricted to its stages, and training specialises it from there."""
+    then starts as the single model restricted to its stages, and training specialises it from there.
+    Without ``classes`` (starting weights whose classes are not stages) a class layer of another
+    shape keeps its initialisation."""
 
     def callback(trainer) -> None:
         own = trainer.model.state_dict()
         keep = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
         names = trainer.model.names
-        rows = [classes.index(int(names[i].removeprefix("stage"))) for i in range(len(names))]
-        for k in (HEAD + "weight", HEAD + "bias"):
+        rows = [] if classes is None else [classes.index(int(names[i].removeprefix("stage"))) for i in range(len(names))]
+        for k in (HEAD + "weight", HEAD + "bias") if rows else ():
             if k in state and k in own and k not in keep and state[k].shape[1:] == own[k].shape[1:]:
                 keep[k] = state[k][rows]
         trainer.model.load_state_dict(keep, strict=False)
         trainer.ema.ema.load_state_dict(keep, strict=False)
-        logger.info("started from the base model: %d of %d tensors (class rows %s)", len(keep), len(own), rows)
+        logger.info("started from the given weights: %d of %d tensors (class rows %s)", len(keep), len(own), rows)
 
     return callback
 

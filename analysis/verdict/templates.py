@@ -97,7 +97,7 @@ def load_template(procedure: Procedure, root: Path | None = None) -> Template | 
         return None
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
-        data = np.load(folder / JOINTS)
+        data = np.load(folder / JOINTS, allow_pickle=False)
     except (OSError, json.JSONDecodeError, ValueError) as exc:
         raise AsmcheckError(path, f"unreadable template ({exc})") from None
     actions = {int(act["action"]): act for act in meta["actions"]}

@@ -48,7 +48,12 @@ def train_stages(
     stride: Annotated[int, typer.Option(help="Use every n-th frame of each view (neighbouring frames are nearly the same image).")] = 3,
     val: Annotated[int, typer.Option("--val", help="How many of the sessions (the last ones) validate.")] = 1,
     weights: Annotated[
-        Path | None, typer.Option(help="Start from these ultralytics weights instead of the untrained packaged yaml.", show_default=False)
+        Path | None,
+        typer.Option(
+            help="Start from this state dict of the task's network (.safetensors, or a .pt of tensors only; nothing is unpickled) "
+            "instead of the untrained packaged yaml.",
+            show_default=False,
+        ),
     ] = None,
     task: Annotated[
         StageTask,
@@ -83,8 +88,16 @@ def train_stages(
     from analysis.stages.training import train_stage_models
     from recorder.config import load_procedure
 
-    with progress_bar("train") as bar:
-        bar_task = bar.add_task("train", total=None)
+    bar = progress_bar("train")
+    shown: list[int] = []  # the bar's task, once training starts: an input refused before is one line alone
+
+    def show(done: int, total: int) -> None:
+        if not shown:
+            bar.start()
+            shown.append(bar.add_task("train", total=total))
+        bar.update(shown[0], completed=done, total=total)
+
+    try:
         manifest = train_stage_models(
             sessions,
             out,
@@ -95,7 +108,7 @@ def train_stages(
             imgsz,
             stride,
             weights=weights,
-            progress=lambda d, t: bar.update(bar_task, completed=d, total=t),
+            progress=show,
             task=task.value,
             device=device,
             cell_epochs=cell_epochs,
@@ -103,6 +116,8 @@ def train_stages(
             seed=seed,
             cell_images=None if cell_images is None else cell_images.value,
         )
+    finally:
+        bar.stop()
     for cell, info in manifest["cells"].items():
         metric = f"val top-1 {info['val_top1']:.3f}" if "val_top1" in info else f"val mAP50 {info['val_map50']:.3f}"
         typer.echo(f"  model {cell}: stages {info['stages']}, {metric}, {info['seconds_per_epoch']:.1f} s/epoch")

@@ -45,7 +45,7 @@ def array_path(session: str | Path, view: str, array: str) -> Path:
 def view_array(session: str | Path, view: str, array: str) -> np.ndarray | None:
     """One per-frame array of one colour stream (:data:`ARRAYS`); ``None`` where the session has none."""
     path = array_path(session, view, array)
-    return np.load(path) if path.is_file() else None
+    return np.load(path, allow_pickle=False) if path.is_file() else None
 
 
 def stage_per_frame(session: str | Path, view: str) -> np.ndarray | None:
@@ -94,5 +94,5 @@ def load_truth(session: str | Path) -> dict:
     """``ground_truth/truth.json`` of a simulated session, plus ``"arrays"``: per colour stream every
     array of :data:`ARRAYS` as numpy."""
     truth = truth_json(session)
-    truth["arrays"] = {name: {key: np.load(array_path(session, name, key)) for key in ARRAYS} for name in truth["frames"]}
+    truth["arrays"] = {name: {key: np.load(array_path(session, name, key), allow_pickle=False) for key in ARRAYS} for name in truth["frames"]}
     return truth

@@ -49,6 +49,7 @@ RANKS = {
     "analysis.pipeline.sync": 3,
     "analysis.calibration": 4,
     "analysis.hands": 4,
+    "analysis.model_checks": 4,
     "analysis.stages": 5,
     "analysis.similarity": 5,
     "analysis.verdict": 6,

@@ -36,7 +36,6 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
         for cell in models.models:  # the first call of a network is slower: not in the timings
             models.scores(cell, inputs[0, :8], "none")
         epochs = [c["seconds_per_epoch"] for c in models.manifest["cells"].values()]
-        base = models.manifest.get("base_model")
         combines = COMBINE if models.mode == "group" else ("-",)  # a group both ways: the vote of the neighbours costs more models
         for combine, tta in ((f, a) for f in combines for a in TTA):
             t2 = time.perf_counter()
@@ -55,7 +54,6 @@ def stages_benchmark(model_dirs: list[Path], session_path: Path, every: int = 1)
                     "sets_per_s_infer": T / (t3 - t2),
                     "sets_per_s_total": T / (t1 - t0 + t3 - t2),
                     "train_s_per_epoch": (min(epochs), max(epochs)),
-                    "base_s_per_epoch": None if base is None else base["seconds_per_epoch"],
                     "transitions": len(timeline.transitions),
                 }
             )
@@ -72,8 +70,6 @@ def stages_lines(r: dict) -> list[str]:
     for row in r["rows"]:
         lo, hi = row["train_s_per_epoch"]
         ep = f"{lo:.1f}" if abs(hi - lo) < 0.05 else f"{lo:.1f}-{hi:.1f}"
-        if row["base_s_per_epoch"] is not None:
-            ep = f"{row['base_s_per_epoch']:.1f} + cells {ep}"
         lines.append(
             f"  {Path(row['models']).name:<28} {row['mode']:<7} {row['combine']:<10} {row['tta']:<5} {row['task']:<9} "
             f"{row['prepare_s']:13.1f} {row['infer_s']:8.1f} {row['crops']:7d} "

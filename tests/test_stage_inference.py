@@ -190,3 +190,22 @@ def test_lazy_inference_reads_what_the_models_give_on_every_input(tiny_sessions:
         assert live.stage_consensus(frames) == cells.consensus_at(1, 0)
         assert set(asked) == {proc.settings.stages.tta}
         live.close()
+
+
+@pytest.mark.slow
+def test_stage_benchmark_times_every_reading_of_each_folder(tiny_sessions: list[Path], tiny_single_model, tiny_group_model) -> None:
+    from analysis.stages.stages_bench import stages_benchmark, stages_lines
+
+    r = stages_benchmark([tiny_group_model.path, tiny_single_model.path], tiny_sessions[1])
+    assert [(row["mode"], row["combine"], row["tta"]) for row in r["rows"]] == [
+        ("group", "active", "flip"),
+        ("group", "active", "none"),
+        ("group", "neighbours", "flip"),
+        ("group", "neighbours", "none"),
+        ("single", "-", "flip"),
+        ("single", "-", "none"),
+    ]
+    assert all(row["sets_per_s_infer"] > 0 and row["crops"] > 0 for row in r["rows"])
+    summary = stages_lines(r)[-1]
+    assert summary.startswith("stages: group (group (active cell), tta flip) ") and summary.endswith(" (inference)")
+    assert "single (single, tta none) " in summary

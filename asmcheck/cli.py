@@ -3,7 +3,8 @@
 Each command group is a module of :mod:`asmcheck.commands`, registered here. Heavy imports (torch,
 ultralytics, mediapipe, rerun) happen inside the commands that need them, so ``asmcheck --help``
 and the recorder stay light. Errors derived from :class:`recorder.errors.AsmcheckError` become one
-line on stderr and exit code 2 in :func:`main`, and only there; ``--debug`` shows the traceback instead.
+line on stderr and exit code 2 in :func:`main`, and only there (also when raised in a worker process:
+they pickle); ``--debug`` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ app.command("export")(export_keypoints)
 
 
 def main() -> None:
-    """Console-script entry point: runs the app and turns AsmcheckError into one line on stderr and its exit code (2)."""
+    """Console-script entry point: runs the app and turns AsmcheckError into one line on stderr and its exit code (2);
+    Ctrl-C says "interrupted" and exits 130."""
     try:
         app()
     except AsmcheckError as exc:
@@ -74,9 +76,10 @@ def main() -> None:
             raise
         typer.echo(f"asmcheck: error: {exc.message}", err=True)
         sys.exit(exc.exit_code)
-    except KeyboardInterrupt:
-        typer.echo("asmcheck: interrupted", err=True)
-        sys.exit(130)
+    except SystemExit as exc:
+        if isinstance(getattr(exc.__context__, "__cause__", None), KeyboardInterrupt):  # typer turns Ctrl-C into exit code 130
+            typer.echo("asmcheck: interrupted", err=True)
+        raise
 
 
 if __name__ == "__main__":

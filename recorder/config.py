@@ -3,11 +3,12 @@
 A procedure is a TOML file (the packaged default is ``recorder/default_procedure.toml``). It is
 parsed into frozen dataclasses; validation names the bad key, the expected type or range and the
 file. Command-line overrides (``--set settings.fusion.depth_weight=0.3``) are applied to the
-parsed TOML before validation, so they are checked the same way.
+parsed TOML before validation, so they are checked the same way (a problem one brings names it).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import logging
@@ -419,9 +420,23 @@ def upgrade_renamed(data: dict[str, Any], path: Path) -> None:
 
 
 def procedure_from_dict(data: Mapping[str, Any], path: str | Path = "<procedure>", overrides: Sequence[str] = ()) -> Procedure:
-    """Validate parsed TOML (plus ``KEY=VALUE`` overrides) into a :class:`Procedure`."""
+    """Validate parsed TOML (plus ``KEY=VALUE`` overrides) into a :class:`Procedure`; the first override that brings a problem is named."""
     path = Path(path)
-    merged = _deep_copy(dict(data))
+    try:
+        return _validated(data, overrides, path)
+    except ConfigError as exc:
+        if exc.path is None or not overrides:  # a malformed override (named already), or the file alone
+            raise
+        for k in range(len(overrides)):  # the file alone, then with each override more
+            try:
+                _validated(data, overrides[:k], path)
+            except ConfigError as first:
+                raise first if k == 0 else ConfigError(None, f"--set {overrides[k - 1]}: {first.problem}") from None
+        raise ConfigError(None, f"--set {overrides[-1]}: {exc.problem}") from None
+
+
+def _validated(data: Mapping[str, Any], overrides: Sequence[str], path: Path) -> Procedure:
+    merged = copy.deepcopy(dict(data))
     for text in overrides:
         _apply_override(merged, *parse_override(text))
     upgrade_renamed(merged, path)
@@ -430,14 +445,6 @@ def procedure_from_dict(data: Mapping[str, Any], path: str | Path = "<procedure>
         raise ConfigError(path, f"schema_version: expected {PROCEDURE_SCHEMA_VERSION}, got {proc.schema_version}")
     _check_procedure(proc, path)
     return proc
-
-
-def _deep_copy(data: Any) -> Any:
-    if isinstance(data, dict):
-        return {k: _deep_copy(v) for k, v in data.items()}
-    if isinstance(data, list):
-        return [_deep_copy(v) for v in data]
-    return data
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

@@ -1,6 +1,8 @@
 """The one exception base class of asmcheck, and its user-facing subclasses.
 
 Library code raises these; only the CLI edge turns them into a one-line message and exit code 2.
+They pickle with their path and problem, so one raised in a worker process (a process pool's)
+reaches the parent as itself.
 """
 
 from __future__ import annotations
@@ -25,6 +27,10 @@ class AsmcheckError(Exception):
         self.path = None if path is None else Path(path)
         self.problem = problem
         super().__init__(self.message)
+
+    def __reduce__(self) -> tuple[type, tuple[Path | None, str]]:
+        """Pickle as ``(class, (path, problem))``: the arguments of ``__init__``, not the message."""
+        return type(self), (self.path, self.problem)
 
     @property
     def message(self) -> str:

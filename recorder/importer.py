@@ -21,6 +21,7 @@ from recorder.rig import Rig, load_rig
 from recorder.rig_formats import rig_from_dat
 from recorder.session import StreamSpec, ensure_new_session_dir
 from recorder.session_writer import SessionWriter
+from recorder.video import DECODE_ERRORS, decode_error_text
 
 logger = logging.getLogger(__name__)
 HOST_BASE_NS = 10**12
@@ -47,11 +48,17 @@ def load_calibration(path: Path, sizes: Sequence[tuple[int, int]], unit_m: float
 
 
 def _frames(path: Path, depth: bool):
-    with av.open(str(path)) as c:
-        stream = c.streams.video[0]
-        for frame in c.decode(stream):
-            t = frame.time if frame.time is not None else None
-            yield t, (frame.to_ndarray(format="gray16le") if depth else frame.to_ndarray(format="bgr24"))
+    """``(time in s or None, image)`` for every frame of a video; a damaged one raises AsmcheckError naming it."""
+    index = 0
+    try:
+        with av.open(str(path)) as c:
+            stream = c.streams.video[0]
+            for frame in c.decode(stream):
+                t = frame.time if frame.time is not None else None
+                yield t, (frame.to_ndarray(format="gray16le") if depth else frame.to_ndarray(format="bgr24"))
+                index += 1
+    except DECODE_ERRORS as exc:
+        raise AsmcheckError(path, f"damaged video: frame {index} does not decode ({decode_error_text(exc)})") from None
 
 
 def import_videos(

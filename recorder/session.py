@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +34,7 @@ import numpy as np
 from recorder.config import Procedure, load_procedure
 from recorder.errors import SessionError
 from recorder.rig import Rig, load_rig
-from recorder.video import COLOUR_CODECS, DEPTH_CODECS, VideoFormat, count_decodable_frames, decode_segment, segment_name
+from recorder.video import COLOUR_CODECS, DEPTH_CODECS, DamagedSegment, VideoFormat, count_decodable_frames, read_stream, segment_name
 
 logger = logging.getLogger(__name__)
 
@@ -240,6 +240,10 @@ def _parse_stream(entry: Any, where: str, path: Path) -> StreamInfo:
     return StreamInfo(spec, seg, written, dropped)
 
 
+def _raise_damage(damage: DamagedSegment) -> None:
+    raise SessionError(damage.path, damage.problem)
+
+
 @dataclass
 class Session:
     """A SESSION folder opened for reading (see :func:`open_session`).
@@ -303,26 +307,36 @@ class Session:
         """Decode frames ``start .. stop-1`` of a stream in order.
 
         Yields BGR uint8 ``(H, W, 3)`` for colour, uint16 ``(H, W)`` millimetres for depth.
+
+        Raises
+        ------
+        SessionError
+            Naming the segment and the frames it holds, where a segment is damaged (it does not
+            decode, or ends early); :meth:`readable_frames` goes on without it instead.
         """
+        return (image for _, image in self._read(stream, start, stop, _raise_damage))
+
+    def readable_frames(
+        self, stream: str, start: int = 0, stop: int | None = None, on_damage: Callable[[DamagedSegment], None] | None = None
+    ) -> Iterator[tuple[int, np.ndarray]]:
+        """``(index, image)`` for every frame ``start .. stop-1`` of a stream that decodes, in order.
+
+        A damaged segment's frames are left out: each is logged as a warning and passed to
+        ``on_damage`` (a step records it for the report), and reading goes on at the next segment.
+        """
+
+        def damaged(damage: DamagedSegment) -> None:
+            logger.warning("%s", damage.message)
+            if on_damage is not None:
+                on_damage(damage)
+
+        return self._read(stream, start, stop, damaged)
+
+    def _read(self, stream: str, start: int, stop: int | None, on_damage: Callable[[DamagedSegment], None]) -> Iterator[tuple[int, np.ndarray]]:
         info = self.streams[stream]
         n = self.frame_count(stream)
         stop = n if stop is None else min(stop, n)
-        seg = info.segment_frames
-        index = start
-        while index < stop:
-            k = index // seg
-            path = self.path / "streams" / segment_name(info.name, k)
-            tolerant = False
-            if not path.exists():
-                path = path.with_name(path.name + ".part")
-                tolerant = True
-            for image in decode_segment(path, info.spec.format, skip=index - k * seg, tolerant=tolerant):
-                yield image
-                index += 1
-                if index >= stop:
-                    return
-            if index < (k + 1) * seg and index < stop:
-                raise SessionError(path, f"segment ends at frame {index}, expected frames up to {min(stop, (k + 1) * seg) - 1}")
+        return read_stream(self.path / "streams", info.name, info.spec.format, info.segment_frames, n, start, stop, on_damage)
 
     def read_frame(self, stream: str, index: int) -> np.ndarray:
         """Decode one frame."""

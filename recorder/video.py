@@ -5,16 +5,19 @@ called ``<stem>-NNNNNN.mkv.part``; when full it is closed, fsynced and renamed t
 ``<stem>-NNNNNN.mkv``. A writer killed at any moment therefore leaves every closed segment intact,
 and the open ``.part`` segment readable up to what reached the disk. Colour is Motion-JPEG
 (intra-only, cheap to encode, every frame decodable on its own) or H.264; depth is FFV1
-``gray16le``, lossless and exact for uint16 millimetres.
+``gray16le``, lossless and exact for uint16 millimetres. Reading a stream back across its segments
+(:func:`read_stream`) reports a segment damaged later (it does not decode, or ends early) with the
+frames it holds and those lost (:class:`DamagedSegment`), and goes on at the next one.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import av
 import numpy as np
@@ -174,11 +177,17 @@ class SegmentedVideoWriter:
             self._close_segment()
 
 
+#: what decoding a damaged segment raises: FFmpeg's container and codec errors, and EOF inside a packet
+DECODE_ERRORS = (av.error.FFmpegError, EOFError)
+
+
 def decode_segment(path: Path, fmt: VideoFormat, skip: int = 0, tolerant: bool = False) -> Iterator[np.ndarray]:
     """Decode the frames of one segment file, skipping the first ``skip``.
 
     With ``tolerant``, decoding stops quietly at the first damaged or truncated packet (for the
-    ``.part`` segment a crashed writer left); otherwise such an error propagates.
+    ``.part`` segment a crashed writer left); otherwise such an error (one of :data:`DECODE_ERRORS`)
+    propagates, for :func:`read_stream`, which knows the frames the segment holds, to report. A
+    truncated file may also just end early, without an error.
     """
     try:
         container = av.open(str(path), mode="r")
@@ -195,12 +204,94 @@ def decode_segment(path: Path, fmt: VideoFormat, skip: int = 0, tolerant: bool =
                     yield frame.to_ndarray(format="gray16le")
                 else:
                     yield frame.to_ndarray(format="bgr24")
-        except (av.error.FFmpegError, EOFError):
+        except DECODE_ERRORS:
             if not tolerant:
                 raise
             logger.debug("stopped at a damaged packet in %s", path)
 
 
+def decode_error_text(exc: BaseException) -> str:
+    """What a decoding error says, without the file name FFmpeg appends (the caller names the file)."""
+    if isinstance(exc, av.error.FFmpegError) and exc.strerror:
+        return exc.strerror
+    return str(exc) or type(exc).__name__
+
+
 def count_decodable_frames(path: Path, fmt: VideoFormat) -> int:
     """Number of frames of a (possibly truncated) segment that decode."""
     return sum(1 for _ in decode_segment(path, fmt, tolerant=True))
+
+
+@dataclass(frozen=True)
+class DamagedSegment:
+    """A segment file that did not decode to the end of the frames asked of it (:func:`read_stream`).
+
+    Attributes
+    ----------
+    stream
+        The stream's name.
+    path
+        The segment file.
+    holds
+        ``(first, last)``: the frame indices of the stream the segment holds (inclusive).
+    lost
+        ``(first, last)``: the frames a read asked for and did not get (inclusive, within ``holds``).
+    reason
+        What the decoder said, or that the file ended early (truncated).
+    """
+
+    stream: str
+    path: Path
+    holds: tuple[int, int]
+    lost: tuple[int, int]
+    reason: str
+
+    @property
+    def problem(self) -> str:
+        """One line without the path: the reason and the frames lost."""
+        lost = f"frames {self.lost[0]}..{self.lost[1]} of stream {self.stream!r} unreadable"
+        if self.lost != self.holds:
+            lost += f" (the segment holds frames {self.holds[0]}..{self.holds[1]})"
+        return f"damaged segment ({self.reason}): {lost}"
+
+    @property
+    def message(self) -> str:
+        """``<path>: <problem>``."""
+        return f"{self.path}: {self.problem}"
+
+    def to_json(self, root: Path) -> dict[str, Any]:
+        """A JSON record, the file relative to ``root`` (the session folder)."""
+        return {"stream": self.stream, "file": str(self.path.relative_to(root)), "holds": list(self.holds), "lost": list(self.lost), "reason": self.reason}
+
+
+def read_stream(
+    folder: Path, stem: str, fmt: VideoFormat, segment_frames: int, n_frames: int, start: int, stop: int, on_damage: Callable[[DamagedSegment], None]
+) -> Iterator[tuple[int, np.ndarray]]:
+    """``(index, image)`` for frames ``start .. stop-1`` (in order) of a stream of ``n_frames`` in ``folder``.
+
+    Segment ``k`` holds frames ``k * segment_frames ..``; where the closed segment is absent, its
+    ``.part`` is read, tolerantly (an unfinished recording, its frames counted already). A segment
+    that does not decode up to the frames asked of it (an error, or the file ends early) is passed
+    to ``on_damage`` with the frames it holds and those lost; reading goes on at the next segment.
+    """
+    index = start
+    while index < stop:
+        k = index // segment_frames
+        holds = (k * segment_frames, min(n_frames, (k + 1) * segment_frames) - 1)
+        end = min(stop, holds[1] + 1)
+        path = folder / segment_name(stem, k)
+        tolerant = not path.exists()
+        if tolerant:
+            path = path.with_name(path.name + ".part")
+        reason = "the file ends early"
+        try:
+            for image in decode_segment(path, fmt, skip=index - holds[0], tolerant=tolerant):
+                yield index, image
+                index += 1
+                if index >= end:
+                    break
+        except DECODE_ERRORS as exc:
+            reason = decode_error_text(exc)
+        if index < end:
+            on_damage(DamagedSegment(stem, path, holds, (index, end - 1), reason))
+            index = end

@@ -1,14 +1,16 @@
 """Write a session and whatever analysis it has into one Rerun recording (``analysis/review.rrd``).
 
 Everything present is logged; what a session lacks (no keypoints yet, no stage models, no depth
-stream) is skipped and said so in the summary. The recording embeds the default blueprint.
+stream) is skipped and said so in the summary. A damaged segment's frames are black in the video and
+absent from the JPEG frames and point clouds; the summary lists the segment. The recording embeds the
+default blueprint.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -32,6 +34,7 @@ from analysis.verdict.templates import Template, load_template, template_dir
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
 from recorder.session import Session, open_session
+from recorder.video import DamagedSegment
 from review import layout
 from review.log import (
     log_actions,
@@ -65,11 +68,17 @@ class ReviewSummary:
     frame_sets: int
     logged: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    damaged: list[DamagedSegment] = field(default_factory=list)
     seconds: float = 0.0
 
     @property
     def size_bytes(self) -> int:
         return self.path.stat().st_size
+
+    def note_damage(self, damage: DamagedSegment) -> None:
+        """Note a damaged segment the recording was written without."""
+        if damage not in self.damaged:
+            self.damaged.append(damage)
 
 
 def _frame_sets(session: Session, procedure: Procedure) -> sync_step.FrameSets:
@@ -80,6 +89,22 @@ def _frame_sets(session: Session, procedure: Procedure) -> sync_step.FrameSets:
     return sync_step.match_frame_sets(
         {n: session.timestamps(n).host_time_ns for n in names}, {n: session.streams[n].spec.fps for n in names}, procedure.settings.sync
     )
+
+
+def _every_frame(session: Session, name: str, on_damage: Callable[[DamagedSegment], None], start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+    """Frames ``start .. stop-1`` of a stream, a black frame for each one a damaged segment lost (the
+    video keeps one frame per camera frame)."""
+    spec = session.streams[name].spec
+    stop = session.frame_count(name) if stop is None else stop
+    black = np.zeros(spec.format.frame_shape, spec.format.frame_dtype)
+    index = start
+    for i, image in session.readable_frames(name, start, stop, on_damage):
+        for _ in range(index, i):
+            yield black
+        yield image
+        index = i + 1
+    for _ in range(index, stop):
+        yield black
 
 
 def write_review(session: Session, procedure: Procedure, out: Path, progress: Callable[[int, int], None] | None = None) -> ReviewSummary:
@@ -112,16 +137,17 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
         idx = sets.frame_index[name]
         have = ~np.ma.getmaskarray(idx)
         if settings.video == "h264":
-            mp4 = encode_h264(session.frames(name), spec.fps, spec.width, spec.height, crf=settings.crf)
+            mp4 = encode_h264(_every_frame(session, name, summary.note_damage), spec.fps, spec.width, spec.height, crf=settings.crf)
             log_video(rec, layout.image(spec.camera), mp4, frame[have], set_time[have], np.ma.getdata(idx)[have])
         else:
             pick = have & (frame % settings.jpeg_every == 0)
             wanted = {int(i): j for j, i in enumerate(np.ma.getdata(idx)[pick])}
             jpegs = [b""] * len(wanted)
-            for i, image in enumerate(session.frames(name, 0, max(wanted) + 1 if wanted else 0)):
+            for i, image in session.readable_frames(name, 0, max(wanted) + 1 if wanted else 0, summary.note_damage):
                 if i in wanted:
                     jpegs[wanted[i]] = encode_jpeg(image, settings.jpeg_quality)
-            log_jpeg_frames(rec, spec.camera, jpegs, frame[pick], set_time[pick])
+            got = np.array([bool(b) for b in jpegs], bool)
+            log_jpeg_frames(rec, spec.camera, [b for b in jpegs if b], frame[pick][got], set_time[pick][got])
         summary.logged.append(f"{name} video ({settings.video})")
         progress(done + 1, total)
     for done, name in enumerate(depth_streams):
@@ -134,10 +160,12 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
         wanted = {int(i): j for j, i in enumerate(np.ma.getdata(idx)[pick])}
         w, h = spec.width // settings.depth_scale, spec.height // settings.depth_scale
         stack = np.zeros((len(wanted), h, w), np.uint16)
-        for i, image in enumerate(session.frames(name, 0, max(wanted) + 1 if wanted else 0)):
+        got = np.zeros(len(wanted), bool)
+        for i, image in session.readable_frames(name, 0, max(wanted) + 1 if wanted else 0, summary.note_damage):
             if i in wanted:
                 stack[wanted[i]] = cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST)  # nearest: no invented depths at edges
-        log_depth(rec, rig[spec.camera], stack, frame[pick], set_time[pick])
+                got[wanted[i]] = True
+        log_depth(rec, rig[spec.camera], stack[got], frame[pick][got], set_time[pick][got])
         summary.logged.append(f"{name} point cloud (every {settings.depth_every}th frame set, 1/{settings.depth_scale} size)")
         progress(len(colour) + done + 1, total)
 
@@ -175,7 +203,7 @@ def write_review(session: Session, procedure: Procedure, out: Path, progress: Ca
             X, src = align_template(template, acts["actions"], T)
             log_template_hand(rec, X, frame, set_time)
             summary.logged.append("template hand")
-            summary.logged += _log_template_videos(rec, template, src, frame, set_time, settings.crf)
+            summary.logged += _log_template_videos(rec, template, src, frame, set_time, settings.crf, summary.note_damage)
     if (a / score_step.OUTPUT).exists():
         log_scores(rec, score_step.read_scores(session.path), set_time)
         summary.logged.append("similarity per action")
@@ -214,8 +242,17 @@ def align_template(template: Template, actions: list[dict], T: int) -> tuple[np.
     return X, src
 
 
-def _log_template_videos(rec: rr.RecordingStream, template: Template, src: np.ndarray, frame: np.ndarray, set_time: np.ndarray, crf: int) -> list[str]:
-    """The template session's camera videos, time-aligned, at half size, as ``template/cams/<cam>/image``."""
+def _log_template_videos(
+    rec: rr.RecordingStream,
+    template: Template,
+    src: np.ndarray,
+    frame: np.ndarray,
+    set_time: np.ndarray,
+    crf: int,
+    on_damage: Callable[[DamagedSegment], None],
+) -> list[str]:
+    """The template session's camera videos, time-aligned, at half size, as ``template/cams/<cam>/image``
+    (black where a damaged segment of the template lost the frame)."""
     try:
         tsession = open_session(template.session)
     except AsmcheckError as exc:
@@ -240,7 +277,7 @@ def _log_template_videos(rec: rr.RecordingStream, template: Template, src: np.nd
             runs = np.split(need, np.flatnonzero(np.diff(need) < 0) + 1)  # non-decreasing runs (one per action)
             for run_ in runs:
                 lo, hi = int(run_.min()), int(run_.max())
-                cache = {lo + i: cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for i, f in enumerate(tsession.frames(name, lo, hi + 1))}
+                cache = {lo + i: cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for i, f in enumerate(_every_frame(tsession, name, on_damage, lo, hi + 1))}
                 for i in run_:
                     yield cache[int(i)]
 
@@ -253,6 +290,8 @@ def _log_template_videos(rec: rr.RecordingStream, template: Template, src: np.nd
 def run(ctx: StepContext) -> list[str]:
     """The ``review`` pipeline step."""
     s = write_review(ctx.session, ctx.procedure, ctx.output(OUTPUT), ctx.progress)
+    for damage in s.damaged:
+        ctx.note_damage(damage)
     lines = [f"{OUTPUT}: {s.size_bytes / 1e6:.1f} MB, {s.frame_sets} frame sets, in {s.seconds:.1f} s; logged: {', '.join(s.logged)}"]
     if s.skipped:
         lines.append(f"  not in it: {', '.join(s.skipped)}")

@@ -1,7 +1,8 @@
 """Shared test helpers and fixtures.
 
-Helpers: a small rig and small synthetic sessions (fast to write and read). Fixtures, built once per
-test run and shared by every test file: the simulated station session (and its analysis), the simulated
+Helpers: a small rig and small synthetic sessions (fast to write and read), damaged segments and
+model bundles, and the ``asmcheck`` command line in a real process. Fixtures, built once per test run
+and shared by every test file: the simulated station session (and its analysis), the simulated
 chessboard captures, two tiny sessions with the stage models trained on them, and an in-process runner
 for the ``asmcheck`` command line.
 """
@@ -11,6 +12,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,6 +104,41 @@ def write_actions(session: Path, cuts: list[int], flags: tuple[str, ...] = ()) -
     missing = list(range(len(cuts), 6))
     (session / "analysis" / "actions.json").write_text(json.dumps({"actions": acts, "missing": missing, "flags": list(flags)}))
     return acts
+
+
+def damage_segment(session: Path, stream: str, how: str, index: int = 1) -> Path:
+    """Damage segment ``index`` of a stream in place: ``random`` replaces its bytes by as many random
+    ones, ``truncated`` cuts it to half its size. Returns the segment file."""
+    path = session / "streams" / f"{stream}-{index:06d}.mkv"
+    data = path.read_bytes()
+    path.write_bytes(np.random.default_rng(0).bytes(len(data)) if how == "random" else data[: len(data) // 2])
+    return path
+
+
+def foreign_hand_model(folder: Path) -> Path:
+    """A ``.task`` that passes the bundle check (a zip with both model files) but that MediaPipe cannot
+    load (the files are random bytes): a user error only the worker processes that load it meet."""
+    path = folder / "foreign.task"
+    with zipfile.ZipFile(path, "w") as zf:
+        for name in ("hand_detector.tflite", "hand_landmarks_detector.tflite"):
+            zf.writestr(name, np.random.default_rng(1).bytes(1000))
+    return path
+
+
+def run_cli(*args: str | Path, cwd: Path = REPO) -> subprocess.CompletedProcess:
+    """``python -m asmcheck ARGS`` in a real process (the console script's exit codes and stderr)."""
+    env = {**os.environ, "COLUMNS": "200"}
+    return subprocess.run([sys.executable, "-m", "asmcheck", *map(str, args)], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess, *needles: str) -> None:
+    """Exit code 2, no traceback, and one line on stderr besides warnings and progress bars, holding ``needles``."""
+    assert result.returncode == 2, (result.stdout, result.stderr)
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip() and not ln.startswith("WARNING") and "━" not in ln]
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
 
 
 @pytest.fixture

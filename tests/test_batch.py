@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from conftest import needs_hand_model, write_session
+from conftest import foreign_hand_model, needs_hand_model, run_cli, write_session
 
 from analysis.pipeline.batch import analyze_sessions, find_sessions
 from recorder.errors import SessionError
@@ -62,3 +62,14 @@ def test_analyze_command_on_a_folder_exit_code_and_lines(tmp_path: Path, cli) ->
     assert "a: no verdict" in out and "b: no verdict" in out
     assert "3 sessions: 2 no verdict, 1 error" in out
     assert (root / "a" / "analysis" / "review.rrd").exists()
+
+
+@pytest.mark.slow
+def test_user_error_in_a_view_worker_is_that_sessions_line(tmp_path: Path) -> None:
+    write_session(tmp_path / "sessions" / "a", n_frames=12)
+    model = foreign_hand_model(tmp_path)  # loaded only by the keypoints2d workers of the session's worker
+    result = run_cli("analyze", tmp_path / "sessions", "--jobs", "2", "--hand-model", model)
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stdout + result.stderr and "internal error" not in result.stdout
+    (line,) = [ln for ln in result.stdout.splitlines() if ln.startswith("a: ")]
+    assert line.startswith("a: error") and f"{model}: MediaPipe cannot load this hand landmarker model" in line

@@ -1,31 +1,14 @@
-"""The CLI edge: built commands listed; every user error is one line naming the file, exit code 2."""
+"""The CLI edge: built commands listed; every user error is one line naming the file (or the flag), exit
+code 2, also when a worker process raised it; Ctrl-C is one line and exit code 130."""
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from conftest import REPO, write_session
-
-ASMCHECK = [sys.executable, "-m", "asmcheck"]
-
-
-def run(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
-    env = {**os.environ, "COLUMNS": "200"}
-    return subprocess.run([*ASMCHECK, *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
-
-
-def _one_line_error(result: subprocess.CompletedProcess, *needles: str) -> None:
-    assert result.returncode == 2, (result.stdout, result.stderr)
-    lines = [ln for ln in result.stderr.splitlines() if ln.strip() and not ln.startswith("WARNING")]
-    assert len(lines) == 1, result.stderr
-    assert "Traceback" not in result.stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
+from conftest import REPO, assert_one_line_error, foreign_hand_model, run_cli, write_session
 
 
 def test_help_lists_built_commands() -> None:
@@ -35,7 +18,7 @@ def test_help_lists_built_commands() -> None:
 
     built = ["analyze", "bench", "calibrate", "demo", "eval", "export", "import", "info", "record", "review", "simulate", "template", "train"]
     assert sorted(typer.main.get_command(app).commands) == built
-    result = run("--help")
+    result = run_cli("--help")
     assert result.returncode == 0
     commands = result.stdout[result.stdout.index("Commands") :]
     listed = [ln.split()[1] for ln in commands.splitlines() if ln.startswith("│ ") and ln[2] != " "]
@@ -43,7 +26,7 @@ def test_help_lists_built_commands() -> None:
 
 
 def test_info_runs() -> None:
-    result = run("info")
+    result = run_cli("info")
     assert result.returncode == 0, result.stderr
     assert "opencv-python-headless (GUI: NONE)" in result.stdout
     assert "settings.fusion.depth_weight" in result.stdout and "0.2" in result.stdout
@@ -53,29 +36,29 @@ def test_info_runs() -> None:
 @pytest.mark.slow
 def test_analyze_and_info_on_a_session(tmp_path: Path) -> None:
     session = write_session(tmp_path / "s", n_frames=20)
-    result = run("analyze", str(session))
+    result = run_cli("analyze", str(session))
     assert result.returncode == 0, result.stderr
     assert "20 frame sets" in result.stdout
     assert (session / "analysis" / "sync.parquet").exists()
-    assert "up to date, skipped" in run("analyze", str(session)).stdout
-    info = run("info", str(session))
+    assert "up to date, skipped" in run_cli("analyze", str(session)).stdout
+    info = run_cli("info", str(session))
     assert info.returncode == 0 and "status    complete" in info.stdout
 
 
 def test_missing_path(tmp_path: Path) -> None:
-    _one_line_error(run("analyze", str(tmp_path / "nowhere")), str(tmp_path / "nowhere"), "session folder not found")
+    assert_one_line_error(run_cli("analyze", str(tmp_path / "nowhere")), str(tmp_path / "nowhere"), "session folder not found")
 
 
 def test_corrupt_session_json(tmp_path: Path) -> None:
     session = write_session(tmp_path / "s", n_frames=5)
     (session / "session.json").write_text('{"schema_version": 1, "sta')
-    _one_line_error(run("analyze", str(session)), str(session / "session.json"), "corrupt JSON")
+    assert_one_line_error(run_cli("analyze", str(session)), str(session / "session.json"), "corrupt JSON")
 
 
 def test_stream_file_missing(tmp_path: Path) -> None:
     session = write_session(tmp_path / "s", n_frames=5)
     (session / "streams" / "left-000000.mkv").unlink()
-    _one_line_error(run("info", str(session)), str(session / "streams" / "left-000000.mkv"), "stream file missing")
+    assert_one_line_error(run_cli("info", str(session)), str(session / "streams" / "left-000000.mkv"), "stream file missing")
 
 
 @pytest.mark.slow
@@ -83,8 +66,8 @@ def test_unknown_config_key(tmp_path: Path) -> None:
     proc = tmp_path / "proc.toml"
     text = (REPO / "recorder" / "default_procedure.toml").read_text().replace("depth_weight = 0.2", "depth_wieght = 0.2")
     proc.write_text(text)
-    _one_line_error(run("info", "--procedure", str(proc)), str(proc), "unknown key 'settings.fusion.depth_wieght'")
-    _one_line_error(run("info", "--set", "settings.smoothing.windw=3"), "unknown key 'settings.smoothing.windw'")
+    assert_one_line_error(run_cli("info", "--procedure", str(proc)), str(proc), "unknown key 'settings.fusion.depth_wieght'")
+    assert_one_line_error(run_cli("info", "--set", "settings.smoothing.windw=3"), "--set settings.smoothing.windw=3: unknown key 'settings.smoothing.windw'")
 
 
 @pytest.mark.slow
@@ -92,9 +75,16 @@ def test_wrong_type(tmp_path: Path) -> None:
     proc = tmp_path / "proc.toml"
     text = (REPO / "recorder" / "default_procedure.toml").read_text().replace("n_stable = 10", 'n_stable = "ten"')
     proc.write_text(text)
-    _one_line_error(run("info", "--procedure", str(proc)), str(proc), "settings.stages.n_stable: expected an integer, got 'ten'")
+    assert_one_line_error(run_cli("info", "--procedure", str(proc)), str(proc), "settings.stages.n_stable: expected an integer, got 'ten'")
     session = write_session(tmp_path / "s", n_frames=5)
-    _one_line_error(run("analyze", str(session), "--set", "settings.sync.tolerance_periods=abc"), "tolerance_periods: expected a number")
+    result = run_cli("analyze", str(session), "--set", "settings.sync.tolerance_periods=abc")
+    assert_one_line_error(result, "error: --set settings.sync.tolerance_periods=abc: settings.sync.tolerance_periods: expected a number")
+
+
+@pytest.mark.slow
+def test_user_error_in_a_view_worker(session_dir: Path, tmp_path: Path) -> None:
+    model = foreign_hand_model(tmp_path)  # loaded only by the keypoints2d step's worker processes
+    assert_one_line_error(run_cli("analyze", session_dir, "--hand-model", model), f"error: {model}: MediaPipe cannot load this hand landmarker model")
 
 
 def test_bad_rig_file(tmp_path: Path) -> None:
@@ -102,17 +92,32 @@ def test_bad_rig_file(tmp_path: Path) -> None:
     data = json.loads((REPO / "calib_data" / "default_rig.json").read_text())
     data["cameras"][1]["K"] = [[1, 2, 3]]
     rig.write_text(json.dumps(data))
-    _one_line_error(run("info", "--rig", str(rig)), str(rig), "cameras[1].K: expected shape (3, 3)")
+    assert_one_line_error(run_cli("info", "--rig", str(rig)), str(rig), "cameras[1].K: expected shape (3, 3)")
 
 
 def test_debug_shows_traceback(tmp_path: Path) -> None:
-    result = run("--debug", "analyze", str(tmp_path / "nowhere"))
+    result = run_cli("--debug", "analyze", str(tmp_path / "nowhere"))
     assert result.returncode != 0 and "Traceback" in result.stderr and "SessionError" in result.stderr
+
+
+def test_ctrl_c_says_interrupted_and_exits_130(monkeypatch, capsys) -> None:
+    from asmcheck import cli
+    from asmcheck.commands import info
+
+    def interrupted() -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(info, "_describe_installation", interrupted)
+    monkeypatch.setattr(sys, "argv", ["asmcheck", "info"])
+    with pytest.raises(SystemExit) as exit_:
+        cli.main()
+    assert exit_.value.code == 130
+    assert capsys.readouterr().err.strip().endswith("asmcheck: interrupted")
 
 
 @pytest.mark.parametrize("args", [("analyze",), ("analyze", "--from")])
 def test_usage_errors_exit_2(args) -> None:
-    assert run(*args).returncode == 2
+    assert run_cli(*args).returncode == 2
 
 
 @pytest.mark.parametrize(
@@ -158,7 +163,7 @@ def test_spread_values_leaves_other_options_alone() -> None:
     ],
 )
 def test_bad_choices_and_removed_options_are_usage_errors(args, tmp_path: Path) -> None:
-    result = run(*(a.format(tmp=tmp_path) for a in args))
+    result = run_cli(*(a.format(tmp=tmp_path) for a in args))
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "Usage:" in result.stderr
     assert not (tmp_path / "OUT").exists() and not (tmp_path / "O").exists()

@@ -72,8 +72,10 @@ def test_bad_procedure_names_file_and_key(tmp_path: Path, edit, message: str) ->
 
 
 def test_bad_override_is_checked_like_the_file() -> None:
-    with pytest.raises(ConfigError, match=r"settings\.fusion\.depth_weight: expected a number >= 0\.0, got -1"):
-        load_procedure(overrides=["settings.fusion.depth_weight=-1"])
+    with pytest.raises(ConfigError, match=r"settings\.fusion\.depth_weight: expected a number >= 0\.0, got -1") as info:
+        load_procedure(overrides=["settings.smoothing.window=3", "settings.fusion.depth_weight=-1"])
+    assert info.value.path is None  # the flag is to blame, not the file
+    assert info.value.message.startswith("--set settings.fusion.depth_weight=-1: ")
     with pytest.raises(ConfigError, match="expected KEY=VALUE"):
         load_procedure(overrides=["settings.fusion.depth_weight"])
     with pytest.raises(ConfigError, match=r"unknown key 'settings\.fusion\.lambda'"):

@@ -1,24 +1,27 @@
 """The analysis pipeline: the runner's resume logic on one step, every step end to end on the simulated
-session and on a real clip, and the fusion benchmark."""
+session and on a real clip, a damaged segment read past and reported, and the fusion benchmark."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DETECTION, SHARED_DATA, needs_hand_model, small_rig, small_streams
+from conftest import DETECTION, SHARED_DATA, damage_segment, needs_hand_model, run_cli, small_rig, small_streams
 
 from analysis.hands.fusion import REASONS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline import runner as pipeline
+from analysis.pipeline.context import read_damage, record_damage
 from analysis.pipeline.runner import STEPS, Step, run_pipeline, step_names
 from analysis.pipeline.sync import read_frame_sets
 from recorder.config import load_procedure
 from recorder.errors import ConfigError, SessionError
 from recorder.session import open_session
 from recorder.session_writer import SessionWriter
+from recorder.video import DamagedSegment
 
 CLIP = SHARED_DATA / "hands" / "stereo_clip"
 
@@ -95,6 +98,35 @@ def test_step_names() -> None:
 
 
 @needs_hand_model
+def test_damage_record_per_step(session_dir: Path) -> None:
+    session = open_session(session_dir)
+    session.analysis_dir.mkdir()
+    segment = session_dir / "streams" / "left-000001.mkv"
+    record_damage(session, "depth", [DamagedSegment("left", segment, (15, 29), (22, 24), "the file ends early")])
+    record_damage(session, "review", [DamagedSegment("left", segment, (15, 29), (22, 29), "the file ends early")])
+    assert read_damage(session.analysis_dir) == [
+        {"stream": "left", "file": "streams/left-000001.mkv", "holds": [15, 29], "lost": [22, 29], "reason": "the file ends early"}
+    ]
+    record_damage(session, "depth", [])
+    record_damage(session, "review", [])  # a rerun that met none: the record goes
+    assert not (session.analysis_dir / "damaged.json").exists() and read_damage(session.analysis_dir) == []
+
+
+@needs_hand_model
+@pytest.mark.slow
+@pytest.mark.parametrize(("stream", "how"), [("left", "random"), ("left", "truncated"), ("kinect_depth", "random"), ("kinect_depth", "truncated")])
+def test_analyze_reads_past_a_damaged_segment(session_dir: Path, stream: str, how: str) -> None:
+    path = damage_segment(session_dir, stream, how)
+    result = run_cli("analyze", session_dir)
+    assert result.returncode == 0, result.stderr  # no verdict here (no stage models): the damage is reported
+    assert "Traceback" not in result.stderr
+    assert f"{path}: damaged segment" in result.stdout and f"WARNING recorder.session: {path}: damaged segment" in result.stderr
+    (damage,) = read_damage(session_dir / "analysis")
+    assert (damage["file"], damage["stream"], damage["holds"]) == (f"streams/{path.name}", stream, [15, 29])
+    record = json.loads((session_dir / "analysis" / "damaged.json").read_text())
+    assert "review" in record and ("keypoints2d" in record) == (stream == "left")
+
+
 @pytest.mark.slow
 def test_every_step_on_the_simulated_session(analysed_session, tmp_path: Path) -> None:
     session, outcomes = analysed_session.path, analysed_session.outcomes

@@ -1,5 +1,5 @@
 """The Rerun review recording: written by the pipeline, read back with Rerun's own reader, served on
-loopback and rendered by headless Chromium."""
+loopback and rendered by headless Chromium; written past a damaged segment."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DETECTION, REPO, needs_hand_model, write_actions
+from conftest import DETECTION, REPO, damage_segment, needs_hand_model, run_cli, write_actions
 
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.stages.step import read_stages
@@ -247,3 +247,15 @@ def test_scores_and_verdict_are_logged(tmp_path: Path) -> None:
     assert sims.column("frame").to_pylist() == [20] and sims.column(f"/{layout.SCORES}:Scalars:scalars").to_pylist() == [[0.9]]
     verdict = store.reader(index="frame", contents=f"/{layout.VERDICT}").to_arrow_table().column(f"/{layout.VERDICT}:TextLog:text").to_pylist()
     assert verdict == [["VERDICT: FAIL\n  action 2 (b): hand fused in 10%"]]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("stream", "how"), [("left", "random"), ("left", "truncated"), ("kinect_depth", "random"), ("kinect_depth", "truncated")])
+def test_review_save_goes_past_a_damaged_segment(session_dir: Path, tmp_path: Path, stream: str, how: str) -> None:
+    path = damage_segment(session_dir, stream, how)
+    out = tmp_path / "out.rrd"
+    result = run_cli("review", session_dir, "--save", out)
+    assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr and f"WARNING recorder.session: {path}: damaged segment" in result.stderr
+    assert f"  {path}: damaged segment" in result.stdout and f"..29 of stream '{stream}' unreadable" in result.stdout
+    assert out.is_file()

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, colour_frame, depth_frame, small_rig, small_streams, write_session
+from conftest import REPO, colour_frame, damage_segment, depth_frame, small_rig, small_streams, write_session
 
 from recorder.config import load_procedure
 from recorder.errors import SessionError
@@ -104,6 +104,23 @@ def test_damaged_session_is_reported(session_dir: Path, damage, message: str) ->
     damage(session_dir)
     with pytest.raises(SessionError, match=message):
         open_session(session_dir)
+
+
+@pytest.mark.parametrize("how", ["random", "truncated"])
+@pytest.mark.parametrize("stream", ["left", "kinect_depth"])
+def test_damaged_segment_is_named_or_read_past(session_dir: Path, stream: str, how: str) -> None:
+    path = damage_segment(session_dir, stream, how)  # segment 1 holds frames 15..29 of 40
+    session = open_session(session_dir)
+    with pytest.raises(SessionError, match=rf"damaged segment \(.+\): frames \d+\.\.29 of stream '{stream}' unreadable") as info:
+        list(session.frames(stream))
+    assert info.value.path == path
+    damaged = []
+    read = [i for i, _ in session.readable_frames(stream, on_damage=damaged.append)]
+    (damage,) = damaged
+    assert (damage.path, damage.holds, damage.lost[1]) == (path, (15, 29), 29)
+    assert damage.lost[0] == 15 if how == "random" else 15 < damage.lost[0] < 29
+    assert read == [i for i in range(40) if not damage.lost[0] <= i <= 29]
+    assert [i for i, _ in session.readable_frames(stream, 35)] == list(range(35, 40))
 
 
 def test_truncated_timestamp_line_is_dropped(tmp_path: Path) -> None:

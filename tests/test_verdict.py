@@ -23,6 +23,8 @@ def test_a_correct_assembly_passes() -> None:
     assert [a["passed"] for a in report["actions"]] == [True] * 5
     assert report_lines(report) == ["VERDICT: PASS"]
     assert check_against_truth(report, [])["matches"]
+    report["damaged"] = [{"stream": "left", "file": "streams/left-000001.mkv", "holds": [15, 29], "lost": [22, 29], "reason": "the file ends early"}]
+    assert report_lines(report)[1] == "  given without frames 22..29 of stream 'left': streams/left-000001.mkv is damaged (the file ends early)"
 
 
 def test_skip_stage_fails_naming_the_action() -> None:

@@ -2,8 +2,8 @@
 
 For each keypoint the median of the valid pixels (non-zero, inside the sensor's range) in a
 ``(2r+1) x (2r+1)`` neighbourhood; invalid or out of range becomes NaN. Depth sees the skin, not
-the joint centre: the fusion step adds ``settings.depth.surface_offset_mm``.
-Output ``analysis/depth.npz``: ``depth_mm (T, H, 21)``.
+the joint centre: the fusion step adds ``settings.depth.surface_offset_mm``. A depth frame of a damaged
+segment gives NaN (noted for the report). Output ``analysis/depth.npz``: ``depth_mm (T, H, 21)``.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def run(ctx: StepContext) -> list[str]:
     want = {int(f): t for t, f in enumerate(idx.filled(-1)) if f >= 0 and kp["present"][0, t].any()}
     radius = ctx.procedure.settings.depth.radius_px
     last = max(want) if want else -1
-    for i, frame in enumerate(session.frames(name, 0, last + 1)):
+    for i, frame in session.readable_frames(name, 0, last + 1, ctx.note_damage):
         t = want.get(i)
         if t is not None:
             depth[t] = sample_depth(frame, kp["px"][0, t].reshape(-1, 2), radius).reshape(H, 21)

@@ -7,7 +7,9 @@ in 3D by the fusion step (:func:`analysis.hands.slots.chirality`), never by Medi
 which swaps on cameras that do not mirror. The result is indexed by the sync step's frame sets:
 ``analysis/keypoints2d.npz`` with ``px (V, T, H, 21, 2)`` pixels per hand slot (NaN where absent),
 ``score (V, T, H)``, ``present (V, T, H)``, and ``dropped (V, T, H)``: detections that fit no hand of
-the world camera (epipolar check, :func:`analysis.hands.slots.match_views`).
+the world camera (epipolar check, :func:`analysis.hands.slots.match_views`). The frames of a damaged
+segment have no keypoints (NaN); the worker returns the segment for the step to note. A user error in
+a worker (a model bundle MediaPipe cannot load) reaches the step as itself.
 """
 
 from __future__ import annotations
@@ -28,19 +30,27 @@ from analysis.pipeline.context import StepContext
 from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
 from analysis.pipeline.sync import read_frame_sets
 from recorder.config import KeypointSettings
+from recorder.errors import AsmcheckError
 from recorder.rig import reorder_rig
+from recorder.video import DamagedSegment
 
 logger = logging.getLogger(__name__)
 
 OUTPUT = "keypoints2d.npz"
 
 
-def landmarker_options(settings: KeypointSettings, model_path: str, max_hands: int | None = None) -> Any:
-    """``HandLandmarkerOptions`` in VIDEO mode from the procedure's keypoint settings."""
-    from mediapipe.tasks.python import BaseOptions
-    from mediapipe.tasks.python.vision import HandLandmarkerOptions, RunningMode
+def open_landmarker(settings: KeypointSettings, model_path: str, max_hands: int | None = None) -> Any:
+    """A ``HandLandmarker`` in VIDEO mode with the procedure's keypoint settings.
 
-    return HandLandmarkerOptions(
+    Raises
+    ------
+    AsmcheckError
+        Naming the model bundle, when MediaPipe cannot load it (a damaged or foreign ``.task`` file).
+    """
+    from mediapipe.tasks.python import BaseOptions
+    from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions, RunningMode
+
+    options = HandLandmarkerOptions(
         base_options=BaseOptions(model_asset_path=model_path),
         running_mode=RunningMode.VIDEO,
         num_hands=settings.max_hands if max_hands is None else max_hands,
@@ -48,16 +58,23 @@ def landmarker_options(settings: KeypointSettings, model_path: str, max_hands: i
         min_hand_presence_confidence=settings.presence_confidence,
         min_tracking_confidence=settings.tracking_confidence,
     )
+    try:
+        return HandLandmarker.create_from_options(options)
+    except (ValueError, RuntimeError) as exc:
+        said = str(exc).partition("ERROR:")[0].strip()  # MediaPipe repeats its message after "ERROR:"
+        raise AsmcheckError(model_path, f"MediaPipe cannot load this hand landmarker model ({said})") from None
 
 
 @dataclass
 class StreamKeypoints:
-    """Per frame of one stream: ``px (N, H, 21, 2)`` per hand slot (NaN = no hand), ``score (N, H)``, ms per frame."""
+    """Per frame of one stream: ``px (N, H, 21, 2)`` per hand slot (NaN = no hand), ``score (N, H)``, ms per
+    frame, and the damaged segments read past (their frames have no hand)."""
 
     stream: str
     px: np.ndarray
     score: np.ndarray
     ms_per_frame: float
+    damaged: list[DamagedSegment]
 
 
 def detect_stream(session_path: str, stream: str, model_path: str, settings: KeypointSettings, log_path: str | None = None) -> StreamKeypoints:
@@ -73,7 +90,6 @@ def detect_stream(session_path: str, stream: str, model_path: str, settings: Key
         os.dup2(fd, 2)
         os.close(fd)
     import mediapipe as mp
-    from mediapipe.tasks.python.vision import HandLandmarker
 
     from recorder.session import open_session
 
@@ -84,11 +100,11 @@ def detect_stream(session_path: str, stream: str, model_path: str, settings: Key
     max_hands = settings.max_hands
     px = np.full((n, max_hands, 21, 2), np.nan)
     score = np.full((n, max_hands), np.nan)
-    options = landmarker_options(settings, model_path)
     previous = np.full((max_hands, 2), np.nan)  # last wrist per slot
+    damaged: list[DamagedSegment] = []
     start = time.perf_counter()
-    with HandLandmarker.create_from_options(options) as landmarker:
-        for i, frame in enumerate(session.frames(stream)):
+    with open_landmarker(settings, model_path) as landmarker:
+        for i, frame in session.readable_frames(stream, on_damage=damaged.append):
             image = mp.Image(image_format=mp.ImageFormat.SRGB, data=np.ascontiguousarray(frame[..., ::-1]))
             result = landmarker.detect_for_video(image, int((ts[i] - ts[0]) // 1_000_000))
             if not result.hand_landmarks:
@@ -99,7 +115,7 @@ def detect_stream(session_path: str, stream: str, model_path: str, settings: Key
                 score[i, slot] = result.handedness[k][0].score if result.handedness else np.nan
                 previous[slot] = hands[k][0]
     elapsed = time.perf_counter() - start
-    return StreamKeypoints(stream, px, score, 1000 * elapsed / max(n, 1))
+    return StreamKeypoints(stream, px, score, 1000 * elapsed / max(n, 1), damaged)
 
 
 def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
@@ -118,8 +134,11 @@ def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(detect_stream, str(session.path), streams[v], str(model.path), settings, log): v for v in views}
         for done, fut in enumerate(as_completed(futures)):
-            results[futures[fut]] = fut.result()
+            results[futures[fut]] = fut.result()  # a worker's AsmcheckError is raised here, as itself
             ctx.progress(done + 1, len(views))
+    for view in views:
+        for damage in results[view].damaged:
+            ctx.note_damage(damage)
     T, H = len(sets), settings.max_hands
     px = np.full((len(views), T, H, 21, 2), np.nan)
     score = np.full((len(views), T, H), np.nan)

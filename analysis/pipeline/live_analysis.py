@@ -20,7 +20,7 @@ import numpy as np
 
 from analysis.hands.fusion import fuse_points
 from analysis.hands.hand_model import resolve
-from analysis.hands.keypoints2d import landmarker_options
+from analysis.hands.keypoints2d import open_landmarker
 from analysis.stages.inference import views_consensus, window_cells
 from analysis.stages.timeline import StageFilter
 from analysis.verdict.actions import PALM, in_area
@@ -59,15 +59,13 @@ class LiveAnalysis:
     def __init__(
         self, rig: Rig, procedure: Procedure, stage_models: Path | None = None, tap_fps: float = 5.0, fps: float = 30.0, hand_model: Path | None = None
     ) -> None:
-        from mediapipe.tasks.python.vision import HandLandmarker
-
         self.rig = rig
         self.procedure = procedure
         settings = procedure.settings
         model = str(resolve(hand_model).path)
         self.landmarkers = {}
         for cam in rig:
-            self.landmarkers[cam.name] = HandLandmarker.create_from_options(landmarker_options(settings.keypoints, model, max_hands=1))
+            self.landmarkers[cam.name] = open_landmarker(settings.keypoints, model, max_hands=1)
         self.models = None
         self.filter = None
         if stage_models is not None:

@@ -4,7 +4,9 @@ Each step is a function from a :class:`~analysis.pipeline.context.StepContext` t
 ``SESSION/analysis/``. After a step succeeds, the runner records a manifest
 (``analysis/.steps/<step>.json``) with the size and modification time of every input and output,
 the step's settings and its version. A later run skips the step while that manifest still matches;
-``from_step`` reruns that step and all after it, ``force`` reruns everything.
+``from_step`` reruns that step and all after it, ``force`` reruns everything. The damaged segments a
+step read past end its summary lines and go to ``analysis/damaged.json``
+(:mod:`analysis.pipeline.context`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Any, Protocol
 
 from analysis.hands import depth, keypoints2d, keypoints3d
 from analysis.pipeline import sync
-from analysis.pipeline.context import StepContext
+from analysis.pipeline.context import StepContext, record_damage
 from analysis.stages import step as stages
 from analysis.verdict import actions, score, verdict
 from recorder.config import Procedure, load_procedure
@@ -350,6 +352,8 @@ def run_pipeline(
         except BaseException:
             ctx.discard()
             raise
+        record_damage(session, step.name, ctx.damaged)
+        lines = [*lines, *(d.message for d in ctx.damaged)]
         manifest = _expected_manifest(session, procedure, step)
         manifest["outputs"] = _fingerprint([session.analysis_dir / n for n in step.outputs], session.path)
         tmp = _manifest_path(session, step).with_suffix(".tmp")

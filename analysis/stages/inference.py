@@ -20,6 +20,7 @@ import numpy as np
 from analysis.stages.models import StageModels
 from analysis.stages.timeline import StageTimeline, consensus, nearest_sample, redate_onsets, run_state_machine
 from recorder.arrays import check_shape
+from recorder.video import DamagedSegment
 
 COMBINE = ("active", "neighbours")
 
@@ -97,9 +98,18 @@ def views_consensus(k: int, probs: Mapping[int, np.ndarray], have: np.ndarray, r
     return np.ma.array(stage, mask=n == 0)
 
 
-def prepare_views(ctx_session, procedure, models: StageModels, sets, every: int, progress: Callable[[int, int], None] | None = None):
+def prepare_views(
+    ctx_session,
+    procedure,
+    models: StageModels,
+    sets,
+    every: int,
+    progress: Callable[[int, int], None] | None = None,
+    on_damage: Callable[[DamagedSegment], None] | None = None,
+):
     """Decode every view once: ``(V, J, S, S, 3)`` model inputs at the chosen frame sets ``(J,)``
-    (every ``every``-th), ``(V, J)`` presence, and the view names."""
+    (every ``every``-th), ``(V, J)`` presence, and the view names. A frame of a damaged segment is
+    absent (``have`` False) and its segment passed to ``on_damage``."""
     session = ctx_session
     rig = session.rig()
     views = [n for n, i in session.streams.items() if i.spec.kind == "colour"]
@@ -111,7 +121,7 @@ def prepare_views(ctx_session, procedure, models: StageModels, sets, every: int,
         idx = sets.frame_index[name]
         want = {int(idx.data[t]): j for j, t in enumerate(chosen) if not np.ma.getmaskarray(idx)[t]}
         if want:
-            for i, frame in enumerate(session.frames(name, 0, max(want) + 1)):
+            for i, frame in session.readable_frames(name, 0, max(want) + 1, on_damage):
                 j = want.get(i)
                 if j is not None:
                     inputs[v, j] = models.prepare(frame, camera, procedure)

@@ -2,8 +2,9 @@
 
 Every view's fixture crop is classified and the views' stages are read for the active stage
 (:mod:`analysis.stages.inference`); a consensus of the views held for ``n_stable`` frame sets moves
-the active stage (:mod:`analysis.stages.timeline`). Output ``analysis/stages.parquet`` (per-view
-class and probability, consensus, active stage) and ``analysis/stages.json`` (transitions).
+the active stage (:mod:`analysis.stages.timeline`); a view's frame in a damaged segment has no
+reading (noted for the report). Output ``analysis/stages.parquet`` (per-view class and probability,
+consensus, active stage) and ``analysis/stages.json`` (transitions).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ def run(ctx: StepContext) -> list[str]:
     models = StageModels(Path(s.models))
     sets = read_frame_sets(ctx.analysis_dir / SYNC_OUTPUT)
     T = len(sets)
-    inputs, have, chosen, views = prepare_views(ctx.session, ctx.procedure, models, sets, s.every, ctx.progress)
+    inputs, have, chosen, views = prepare_views(ctx.session, ctx.procedure, models, sets, s.every, ctx.progress, ctx.note_damage)
     timeline, cells = infer(models, inputs, have, chosen, T, s)
     per_view, per_conf = cells.views_over(timeline.used)  # (V, T): what was read for the active stage
     cons = timeline.consensus

@@ -4,7 +4,8 @@ A session passes only if the stages went 1 -> N in order (forward one stage at a
 backward step, the last stage reached), the actions step found every action once, in order and
 done where it should be, and every action's similarity to the template passed. Each failure names
 the stage or action and why. Output ``analysis/report.json``; ``asmcheck analyze`` exits 0 on a
-pass and 1 on a fail.
+pass and 1 on a fail. The report lists the damaged segments the steps read past (``damaged``: file,
+stream, the frames it holds and those lost), whose frames the verdict was given without.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.pipeline.context import StepContext, read_output_json
+from analysis.pipeline.context import StepContext, read_damage, read_output_json
 from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
 from analysis.pipeline.sync import read_frame_sets
 from analysis.stages.step import TRANSITIONS
@@ -98,16 +99,26 @@ def run(ctx: StepContext) -> list[str]:
     scores = score_step.read_scores(ctx.session.path)
     t = read_frame_sets(ctx.analysis_dir / SYNC_OUTPUT).time_ns
     report = decide(ctx.procedure, transitions, acts, scores, (t - t[0]) / 1e9)
-    report.update(session=str(ctx.session.path), procedure=ctx.procedure.name, template=scores.get("template"), complete_recording=ctx.session.complete)
+    report.update(
+        session=str(ctx.session.path),
+        procedure=ctx.procedure.name,
+        template=scores.get("template"),
+        complete_recording=ctx.session.complete,
+        damaged=read_damage(ctx.analysis_dir),
+    )
     ctx.output(OUTPUT).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     ctx.progress(1, 1)
     return report_lines(report)
 
 
 def report_lines(report: dict) -> list[str]:
-    """The verdict for the terminal: one line, then one per failure."""
+    """The verdict for the terminal: one line, then one per failure, then one per damaged segment."""
     lines = [f"VERDICT: {report['verdict'].upper()}" + ("" if report["verdict"] == "pass" else f" ({len(report['failures'])} reasons)")]
     lines += [f"  - {f['reason']}" for f in report["failures"]]
+    lines += [
+        f"  given without frames {d['lost'][0]}..{d['lost'][1]} of stream {d['stream']!r}: {d['file']} is damaged ({d['reason']})"
+        for d in report.get("damaged", [])
+    ]
     return lines
 
 

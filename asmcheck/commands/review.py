@@ -55,7 +55,8 @@ def review(
 
 
 def _save(session: Path, save: Path, force: bool, procedure: Path | None, settings: list[str] | None) -> None:
-    """Write the session's recording to ``save`` (through a hidden temporary file beside it)."""
+    """Write the session's recording to ``save`` (through a hidden temporary file beside it), naming any
+    damaged segment it was written without."""
     from analysis.pipeline.runner import load_session_procedure
     from recorder.session import open_session
     from review.build import write_review
@@ -66,3 +67,5 @@ def _save(session: Path, save: Path, force: bool, procedure: Path | None, settin
     summary = write_review(sess, load_session_procedure(sess, procedure, settings or ()), tmp)
     tmp.replace(save)
     typer.echo(f"wrote {save}: {save.stat().st_size / 1e6:.1f} MB; logged: {', '.join(summary.logged)}")
+    for damage in summary.damaged:
+        typer.echo(f"  {damage.message}")

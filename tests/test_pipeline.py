@@ -118,7 +118,7 @@ def test_damage_record_per_step(session_dir: Path) -> None:
 def test_analyze_reads_past_a_damaged_segment(session_dir: Path, stream: str, how: str) -> None:
     path = damage_segment(session_dir, stream, how)
     result = run_cli("analyze", session_dir)
-    assert result.returncode == 0, result.stderr  # no verdict here (no stage models): the damage is reported
+    assert result.returncode == 0, result.stderr  # no verdict (no stage models): the damage is reported
     assert "Traceback" not in result.stderr
     assert f"{path}: damaged segment" in result.stdout and f"WARNING recorder.session: {path}: damaged segment" in result.stderr
     (damage,) = read_damage(session_dir / "analysis")

@@ -134,7 +134,7 @@ def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(detect_stream, str(session.path), streams[v], str(model.path), settings, log): v for v in views}
         for done, fut in enumerate(as_completed(futures)):
-            results[futures[fut]] = fut.result()  # a worker's AsmcheckError is raised here, as itself
+            results[futures[fut]] = fut.result()  # re-raises a worker's AsmcheckError as itself
             ctx.progress(done + 1, len(views))
     for view in views:
         for damage in results[view].damaged:

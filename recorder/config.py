@@ -3,14 +3,14 @@
 A procedure is a TOML file (the packaged default is ``recorder/default_procedure.toml``). It is
 parsed into frozen dataclasses; validation names the bad key, the expected type or range and the
 file. Command-line overrides (``--set settings.fusion.depth_weight=0.3``) are applied to the
-parsed TOML before validation, so they are checked the same way.
+parsed TOML before validation, so they are checked the same way (a problem one brings names it).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
-import logging
 import math
 import sys
 import types
@@ -23,6 +23,7 @@ from typing import Any, Literal
 import tomli_w
 
 from recorder.errors import ConfigError
+from recorder.renamed_settings import upgrade_renamed, upgrade_renamed_override
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -31,7 +32,6 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 PROCEDURE_SCHEMA_VERSION = 1
 
-log = logging.getLogger(__name__)
 
 
 def _setting(default: Any, help: str, *, min: float | None = None, max: float | None = None, min_exclusive: bool = False) -> Any:
@@ -387,53 +387,24 @@ def _apply_override(data: dict[str, Any], key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
-# Keys and values that were renamed: files that use the old spelling still load, with a warning.
-RENAMED_KEYS = {"settings.stages.fusion": "settings.stages.combine"}
-RENAMED_VALUES = {("settings.smoothing.method", "thesis"): "trailing-mean"}
-
-
-def _table(data: dict[str, Any], dotted: str) -> tuple[dict[str, Any] | None, str]:
-    """The table that holds ``dotted``'s last part (None where the path is absent), and that part."""
-    *parents, leaf = dotted.split(".")
-    node: Any = data
-    for part in parents:
-        node = node.get(part) if isinstance(node, dict) else None
-    return (node if isinstance(node, dict) else None), leaf
-
-
-def upgrade_renamed(data: dict[str, Any], path: Path) -> None:
-    """Rewrite renamed keys and values of parsed TOML in place to today's names, warning once for each."""
-    for old, new in RENAMED_KEYS.items():
-        table, leaf = _table(data, old)
-        if table is None or leaf not in table:
-            continue
-        new_leaf = new.rsplit(".", 1)[1]
-        if new_leaf in table:
-            raise ConfigError(path, f"{old} and {new} are both set: {old} is the old name of {new}; keep only {new}")
-        table[new_leaf] = table.pop(leaf)
-        log.warning("%s: %s is now called %s (the old name still loads)", path, old, new)
-    for (key, old_value), new_value in RENAMED_VALUES.items():
-        table, leaf = _table(data, key)
-        if table is not None and table.get(leaf) == old_value:
-            table[leaf] = new_value
-            log.warning("%s: %s = %r is now called %r (the old value still loads)", path, key, old_value, new_value)
-
-
-def upgrade_renamed_override(key: str, value: Any) -> tuple[str, Any]:
-    """A ``--set KEY=VALUE`` in today's names (an old key or value still works, with a warning)."""
-    if key in RENAMED_KEYS:
-        log.warning("--set %s: now called %s (the old name still works)", key, RENAMED_KEYS[key])
-        key = RENAMED_KEYS[key]
-    if (key, value) in RENAMED_VALUES:
-        log.warning("--set %s=%s: the value is now called %r (the old value still works)", key, value, RENAMED_VALUES[key, value])
-        value = RENAMED_VALUES[key, value]
-    return key, value
-
-
 def procedure_from_dict(data: Mapping[str, Any], path: str | Path = "<procedure>", overrides: Sequence[str] = ()) -> Procedure:
-    """Validate parsed TOML (plus ``KEY=VALUE`` overrides) into a :class:`Procedure`."""
+    """Validate parsed TOML (plus ``KEY=VALUE`` overrides) into a :class:`Procedure`; the first override that brings a problem is named."""
     path = Path(path)
-    merged = _deep_copy(dict(data))
+    try:
+        return _validated(data, overrides, path)
+    except ConfigError as exc:
+        if exc.path is None or not overrides:  # a malformed override (named already), or the file alone
+            raise
+        for k in range(len(overrides)):  # the file alone, then with each override more
+            try:
+                _validated(data, overrides[:k], path)
+            except ConfigError as first:
+                raise first if k == 0 else ConfigError(None, f"--set {overrides[k - 1]}: {first.problem}") from None
+        raise ConfigError(None, f"--set {overrides[-1]}: {exc.problem}") from None
+
+
+def _validated(data: Mapping[str, Any], overrides: Sequence[str], path: Path) -> Procedure:
+    merged = copy.deepcopy(dict(data))
     upgrade_renamed(merged, path)
     for text in overrides:
         _apply_override(merged, *upgrade_renamed_override(*parse_override(text)))
@@ -442,14 +413,6 @@ def procedure_from_dict(data: Mapping[str, Any], path: str | Path = "<procedure>
         raise ConfigError(path, f"schema_version: expected {PROCEDURE_SCHEMA_VERSION}, got {proc.schema_version}")
     _check_procedure(proc, path)
     return proc
-
-
-def _deep_copy(data: Any) -> Any:
-    if isinstance(data, dict):
-        return {k: _deep_copy(v) for k, v in data.items()}
-    if isinstance(data, list):
-        return [_deep_copy(v) for v in data]
-    return data
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

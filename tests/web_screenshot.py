@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import json
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -69,13 +72,14 @@ def screenshot(url: str, out: Path, wait_s: float = 150.0, settle_s: float = 20.
     if chromium is None:
         raise RuntimeError("no chromium found (Debian: apt-get install chromium)")
     port = _free_port()
-    with tempfile.TemporaryDirectory(prefix="asmcheck-chromium-") as profile:
+    # the profile is thrown away; a renderer still closing may leave a file behind in it
+    with tempfile.TemporaryDirectory(prefix="asmcheck-chromium-", ignore_cleanup_errors=True) as profile:
         cmd = [
             chromium, "--headless=new", "--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--ignore-gpu-blocklist",
             f"--remote-debugging-port={port}", "--remote-debugging-address=127.0.0.1", f"--user-data-dir={profile}",
             f"--window-size={size[0]},{size[1]}", "--no-first-run", "--disable-background-networking", "about:blank",
         ]  # fmt: skip
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         t0 = time.monotonic()
         try:
             pages = None
@@ -107,11 +111,23 @@ def screenshot(url: str, out: Path, wait_s: float = 150.0, settle_s: float = 20.
             Path(out).write_bytes(base64.b64decode(shot["data"]))
             return {"ready": ready, "ready_s": t_ready, "total_s": time.monotonic() - t0}
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            _stop_group(proc)
+
+
+def _stop_group(proc: subprocess.Popen) -> None:
+    """End chromium and every process it started (its own process group: zygote, GPU, renderers)."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout=10)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)  # children that outlived the main process
 
 
 def main() -> int:

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import av
 import numpy as np
 
 from recorder.config import Procedure, load_procedure
+from recorder.consistency import StreamFacts, check_cameras, check_depth_pixel_format, check_image_sizes, timing_problems
 from recorder.errors import AsmcheckError
 from recorder.rig import Rig, load_rig
 from recorder.rig_formats import rig_from_dat
@@ -26,17 +28,33 @@ logger = logging.getLogger(__name__)
 HOST_BASE_NS = 10**12
 
 
-def _probe(path: Path) -> tuple[int, int, float, int]:
-    """Width, height, frame rate and frame count (0 if unknown) of a video."""
+@dataclass(frozen=True)
+class VideoProbe:
+    """What a video's container says: image size in pixels, frame rate, frame count and pixel format."""
+
+    width: int
+    height: int
+    fps: float
+    frames: int
+    pixel_format: str
+
+
+def _probe(path: Path) -> VideoProbe:
+    """Size, rate, frame count (counted from the packets where the container does not say) and pixel format of a video."""
     try:
         with av.open(str(path)) as c:
             s = c.streams.video[0]
             rate = float(s.average_rate or s.guessed_rate or 30)
-            return s.codec_context.width, s.codec_context.height, rate, int(s.frames or 0)
+            frames = int(s.frames or 0) or sum(1 for packet in c.demux(s) if packet.size)
+            return VideoProbe(s.codec_context.width, s.codec_context.height, rate, frames, s.codec_context.pix_fmt or "")
     except FileNotFoundError:
         raise AsmcheckError(path, "video file not found") from None
     except (av.error.FFmpegError, IndexError) as exc:
         raise AsmcheckError(path, f"not a readable video ({exc})") from None
+
+
+def _facts(name: str, kind: str, camera: str, probe: VideoProbe, path: Path) -> StreamFacts:
+    return StreamFacts(name, kind, camera, probe.width, probe.height, probe.fps, probe.frames / probe.fps, path)
 
 
 def load_calibration(path: Path, sizes: Sequence[tuple[int, int]], unit_m: float) -> Rig:
@@ -69,24 +87,26 @@ def import_videos(
     if not videos:
         raise AsmcheckError(None, "give at least one --video")
     probes = [_probe(Path(v)) for v in videos]
-    rig = load_calibration(Path(calibration), [(w, h) for w, h, _, _ in probes], unit_m)
+    rig = load_calibration(Path(calibration), [(p.width, p.height) for p in probes], unit_m)
+    procedure = procedure or load_procedure()
     if len(rig) != len(videos):
         raise AsmcheckError(calibration, f"has {len(rig)} cameras but {len(videos)} videos were given")
-    for cam, (w, h, _, _), v in zip(rig, probes, videos):
-        if (cam.width, cam.height) != (w, h):
-            raise AsmcheckError(v, f"is {w}x{h} but camera {cam.name!r} is calibrated for {cam.width}x{cam.height}")
     if rig.cameras[0].name != rig.world_camera:
         raise AsmcheckError(calibration, f"the first video must belong to the world camera {rig.world_camera!r}")
-    streams = [StreamSpec(cam.name, "colour", cam.name, cam.width, cam.height, fps, quality=2) for cam, (_, _, fps, _) in zip(rig, probes)]
+    facts = [_facts(cam.name, "colour", cam.name, p, Path(v)) for cam, p, v in zip(rig, probes, videos)]
     if depth is not None:
-        dw, dh, dfps, _ = _probe(Path(depth))
-        world = rig[rig.world_camera]
-        if (dw, dh) != (world.width, world.height):
-            raise AsmcheckError(depth, f"depth is {dw}x{dh} but must be registered to {world.name!r} ({world.width}x{world.height})")
-        streams.append(StreamSpec(f"{world.name}_depth", "depth", world.name, dw, dh, dfps))
-    total = sum(p[3] for p in probes) or None
+        depth_probe = _probe(Path(depth))
+        check_depth_pixel_format(Path(depth), depth_probe.pixel_format)
+        facts.append(_facts(f"{rig.world_camera}_depth", "depth", rig.world_camera, depth_probe, Path(depth)))
+    check_cameras(facts, rig, Path(calibration))
+    check_image_sizes(facts, rig, Path(calibration))
+    timing = timing_problems(facts, procedure.settings.sync.tolerance_periods)
+    if timing:
+        raise timing[0]
+    streams = [StreamSpec(f.name, f.kind, f.camera, f.width, f.height, f.fps, quality=2 if f.kind == "colour" else 3) for f in facts]
+    total = sum(p.frames for p in probes) or None
     done = 0
-    with SessionWriter.create(out, rig, procedure or load_procedure(), streams, station="imported videos", mode="imported") as writer:
+    with SessionWriter.create(out, rig, procedure, streams, station="imported videos", mode="imported") as writer:
         sources = [(s, Path(v), False) for s, v in zip(streams, videos)]
         if depth is not None:
             sources.append((streams[-1], Path(depth), True))

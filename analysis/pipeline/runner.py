@@ -23,6 +23,7 @@ from analysis.pipeline.context import StepContext
 from analysis.stages import step as stages
 from analysis.verdict import actions, score, verdict
 from recorder.config import Procedure, load_procedure
+from recorder.consistency import check_session
 from recorder.errors import ConfigError
 from recorder.session import Session, open_session
 
@@ -312,6 +313,8 @@ def run_pipeline(
     for problem in session.problems:
         logger.warning("%s: %s", session.path, problem)
     procedure = load_session_procedure(session, procedure_path, overrides)
+    for warning in check_session(session, procedure.settings.sync.tolerance_periods):
+        logger.warning("%s", warning)
     session.analysis_dir.mkdir(exist_ok=True)
     (session.analysis_dir / MANIFEST_DIR).mkdir(exist_ok=True)
     outcomes = []

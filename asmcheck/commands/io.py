@@ -23,9 +23,17 @@ def import_session(
     from recorder.config import load_procedure
     from recorder.importer import import_videos
 
-    with progress_bar("import") as bar:
-        task = bar.add_task("import", total=None)
-        out = import_videos(session, video, calibration, depth, unit_m, load_procedure(procedure), progress=lambda d, t: bar.update(task, completed=d, total=t))
+    bar = progress_bar("import")
+    task = bar.add_task("import", total=None)
+
+    def progress(done: int, total: int) -> None:
+        bar.start()  # on the first frame: a refused import draws no bar above its error line
+        bar.update(task, completed=done, total=total)
+
+    try:
+        out = import_videos(session, video, calibration, depth, unit_m, load_procedure(procedure), progress=progress)
+    finally:
+        bar.stop()
     typer.echo(f"wrote {out}")
 
 

@@ -3,7 +3,8 @@
 Each video becomes the colour stream of the rig camera at the same position (the first video is
 the world camera); an optional 16-bit depth video becomes the world camera's depth stream. Frame
 times come from the videos' own timestamps (they are taken as already synchronised) on a common
-host time base.
+host time base. Videos that do not fit the calibration or each other are refused before anything
+is written (:mod:`recorder.consistency`).
 """
 
 from __future__ import annotations

@@ -304,6 +304,12 @@ def run_pipeline(
     Returns
     -------
     One outcome per step.
+
+    Raises
+    ------
+    SessionError, CalibrationError
+        Before any step runs, when the streams and the calibration disagree
+        (:func:`recorder.consistency.check_session`); rate and length departures are logged as warnings.
     """
     reporter = _Quiet() if reporter is None else reporter
     names = step_names(steps)

@@ -25,6 +25,7 @@ from analysis.pipeline.context import StepContext, record_damage
 from analysis.stages import step as stages
 from analysis.verdict import actions, score, verdict
 from recorder.config import Procedure, load_procedure
+from recorder.consistency import check_session
 from recorder.errors import ConfigError
 from recorder.session import Session, open_session
 
@@ -305,6 +306,12 @@ def run_pipeline(
     Returns
     -------
     One outcome per step.
+
+    Raises
+    ------
+    SessionError, CalibrationError
+        Before any step runs, when the streams and the calibration disagree
+        (:func:`recorder.consistency.check_session`); rate and length departures are logged as warnings.
     """
     reporter = _Quiet() if reporter is None else reporter
     names = step_names(steps)
@@ -314,6 +321,8 @@ def run_pipeline(
     for problem in session.problems:
         logger.warning("%s: %s", session.path, problem)
     procedure = load_session_procedure(session, procedure_path, overrides)
+    for warning in check_session(session, procedure.settings.sync.tolerance_periods):
+        logger.warning("%s", warning)
     session.analysis_dir.mkdir(exist_ok=True)
     (session.analysis_dir / MANIFEST_DIR).mkdir(exist_ok=True)
     outcomes = []

@@ -17,7 +17,6 @@ Everything is resumable: sessions, templates and analysis steps already in ``OUT
 
 from __future__ import annotations
 
-import json
 import logging
 import multiprocessing
 import time
@@ -27,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from recorder.errors import AsmcheckError
+from recorder.file_reading import read_json_object
 
 logger = logging.getLogger(__name__)
 
@@ -146,8 +146,8 @@ def model_threshold(similarity: Path) -> float:
     calibration = similarity / "calibration.json"
     source = calibration if calibration.is_file() else similarity / "model.json"
     try:
-        return float(json.loads(source.read_text(encoding="utf-8"))["threshold"])
-    except (OSError, ValueError, KeyError) as exc:
+        return float(read_json_object(source, AsmcheckError)["threshold"])
+    except (TypeError, ValueError, KeyError) as exc:
         raise AsmcheckError(source, f"no readable threshold ({exc})") from None
 
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from recorder.arrays import check_shape
 from recorder.errors import CalibrationError
+from recorder.file_reading import read_json_object
 
 RIG_SCHEMA_VERSION = 1
 CAMERA_KINDS = ("rgbd", "rgb")
@@ -439,17 +440,7 @@ def load_rig(path: str | Path) -> Rig:
         If the file is missing, not JSON, or not a valid rig.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CalibrationError(path, "calibration file not found") from None
-    except OSError as exc:
-        raise CalibrationError(path, f"cannot read: {exc.strerror}") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CalibrationError(path, f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    return rig_from_dict(data, path)
+    return rig_from_dict(read_json_object(path, CalibrationError, "calibration file not found"), path)
 
 
 def save_rig(rig: Rig, path: str | Path) -> Path:

@@ -18,6 +18,7 @@ import numpy as np
 import tomli_w
 
 from recorder.errors import CalibrationError
+from recorder.file_reading import read_text
 from recorder.rig import Camera, Rig
 
 if sys.version_info >= (3, 11):
@@ -68,10 +69,9 @@ def rig_to_anipose(rig: Rig, unit_m: float = 0.001) -> str:
 
 def rig_from_anipose(path: Path, unit_m: float = 0.001, world: str | None = None, rgbd: tuple[str, ...] = ("kinect",)) -> Rig:
     """Read an aniposelib TOML camera file."""
+    text = read_text(path, CalibrationError, "file not found")
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CalibrationError(path, "file not found") from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationError(path, f"not valid TOML: {exc}") from None
     cams = []
@@ -187,10 +187,10 @@ def rig_from_dat(folder: Path, size: tuple[int, int], unit_m: float, world: str 
         pose = next((p for p in (folder / f"{name}_rot_trans.dat", folder / f"rot_trans_{name}.dat") if p.is_file()), None)
         if pose is None:
             raise CalibrationError(intr, f"no pose file {name}_rot_trans.dat or rot_trans_{name}.dat beside it")
-        text = intr.read_text(encoding="utf-8")
+        text = read_text(intr, CalibrationError)
         K = _numbers_after(text, "intrinsic", 9, intr).reshape(3, 3)
         D = _numbers_after(text, "distortion", 5, intr)
-        ptext = pose.read_text(encoding="utf-8")
+        ptext = read_text(pose, CalibrationError)
         R = _numbers_after(ptext, "R", 9, pose).reshape(3, 3)
         T = _numbers_after(ptext, "T", 3, pose)
         U, _, Vt = np.linalg.svd(R)  # re-orthonormalise printed rotations

@@ -33,6 +33,7 @@ import numpy as np
 
 from recorder.config import Procedure, load_procedure
 from recorder.errors import SessionError
+from recorder.file_reading import read_json_object, read_text
 from recorder.rig import Rig, load_rig
 from recorder.video import COLOUR_CODECS, DEPTH_CODECS, DamagedSegment, VideoFormat, count_decodable_frames, read_stream, segment_name
 
@@ -178,10 +179,7 @@ def read_timestamps(path: Path) -> Timestamps:
     SessionError
         If the file is missing or malformed.
     """
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SessionError(path, "timestamp file missing") from None
+    text = read_text(path, SessionError, "timestamp file missing")
     lines = text.split("\n")
     if not lines or lines[0].strip() != TS_HEADER:
         raise SessionError(path, f"not a timestamp table: expected the header {TS_HEADER!r}")
@@ -350,10 +348,10 @@ class Session:
         if not path.exists():
             return []
         out = []
-        for line in path.read_text(encoding="utf-8").splitlines():
+        for line in path.read_bytes().splitlines():
             try:
                 out.append(json.loads(line))
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, UnicodeDecodeError):
                 logger.warning("%s: skipped a damaged line", path)
         return out
 
@@ -370,14 +368,7 @@ def open_session(path: str | Path) -> Session:
     if not path.is_dir():
         raise SessionError(path, "not a folder (a SESSION is a folder with session.json)")
     meta_path = path / "session.json"
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SessionError(meta_path, "missing: this folder is not an asmcheck session") from None
-    except json.JSONDecodeError as exc:
-        raise SessionError(meta_path, f"corrupt JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    if not isinstance(meta, dict):
-        raise SessionError(meta_path, "expected a JSON object")
+    meta = read_json_object(meta_path, SessionError, "missing: this folder is not an asmcheck session")
     version = meta.get("schema_version")
     if not isinstance(version, int) or version < 1:
         raise SessionError(meta_path, f"schema_version: expected a positive integer, got {version!r}")

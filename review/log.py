@@ -231,12 +231,12 @@ def log_verdict(rec: rr.RecordingStream, report: dict, frame_time_ns: np.ndarray
 def read_events(path: Path) -> list[dict]:
     """``events.jsonl`` as a list of records (a torn last line, from a crash, is left out with a warning)."""
     out = []
-    for i, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines()):
+    for i, line in enumerate(Path(path).read_bytes().splitlines()):
         if not line.strip():
             continue
         try:
             out.append(json.loads(line))
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, UnicodeDecodeError):
             logger.warning("%s: line %d is not JSON (left out)", path, i + 1)
     return out
 

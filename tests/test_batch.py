@@ -43,7 +43,7 @@ def test_batch_isolates_a_broken_session(tmp_path: Path) -> None:
         assert (root / name / "analysis" / "keypoints3d.parquet").exists()
         assert "keypoints2d: done" in by[name].log.read_text()
     assert by["c-bad"].status == "error"
-    assert "session.json" in by["c-bad"].detail and "corrupt JSON" in by["c-bad"].detail
+    assert "session.json" in by["c-bad"].detail and "not valid JSON" in by["c-bad"].detail
     # up to date now: a second run skips every step
     again = analyze_sessions(find_sessions(root)[:1])
     assert again[0].status == "no verdict"
@@ -58,7 +58,7 @@ def test_analyze_command_on_a_folder_exit_code_and_lines(tmp_path: Path, cli) ->
     assert result.exit_code == 2, result.output
     out = result.stdout
     assert "analysing 3 sessions" in out
-    assert "c-bad: error" in out and "corrupt JSON" in out
+    assert "c-bad: error" in out and "not valid JSON" in out
     assert "a: no verdict" in out and "b: no verdict" in out
     assert "3 sessions: 2 no verdict, 1 error" in out
     assert (root / "a" / "analysis" / "review.rrd").exists()

@@ -52,7 +52,7 @@ def test_missing_path(tmp_path: Path) -> None:
 def test_corrupt_session_json(tmp_path: Path) -> None:
     session = write_session(tmp_path / "s", n_frames=5)
     (session / "session.json").write_text('{"schema_version": 1, "sta')
-    assert_one_line_error(run_cli("analyze", str(session)), str(session / "session.json"), "corrupt JSON")
+    assert_one_line_error(run_cli("analyze", str(session)), str(session / "session.json"), "not valid JSON")
 
 
 def test_stream_file_missing(tmp_path: Path) -> None:

@@ -93,7 +93,7 @@ def test_missing_stream_file_is_named(session_dir: Path) -> None:
 @pytest.mark.parametrize(
     ("damage", "message"),
     [
-        (lambda p: (p / "session.json").write_text('{"schema_version": 1, "status": '), "session.json: corrupt JSON"),
+        (lambda p: (p / "session.json").write_text('{"schema_version": 1, "status": '), "session.json: not valid JSON"),
         (lambda p: (p / "session.json").unlink(), "session.json: missing"),
         (lambda p: (p / "session.json").write_text('{"schema_version": 7, "status": "complete", "streams": []}'), "schema_version 7 is newer"),
         (lambda p: (p / "streams" / "left.ts.csv").unlink(), r"left\.ts\.csv: timestamp file missing"),

@@ -243,5 +243,5 @@ def test_truth_deviations_reads_only_the_truth_json(tmp_path: Path) -> None:
     path.write_text('{"deviations": [{"mode": "wrong-motion", "action": 3}, {"mode": "rework", "action": 2}]}')
     assert wrong_motion_actions(tmp_path) == {3} and len(truth_deviations(tmp_path)) == 2
     path.write_text('{"deviations": [')
-    with pytest.raises(AsmcheckError, match=r"truth\.json: corrupt JSON"):
+    with pytest.raises(AsmcheckError, match=r"truth\.json: not valid JSON"):
         truth_deviations(tmp_path)

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from recorder.errors import CalibrationError
+from recorder.file_reading import read_json_object
 from recorder.rig import Camera, Rig
 
 INTRINSICS_KIND = "asmcheck intrinsics"
@@ -25,17 +26,11 @@ def intrinsics_to_dict(cameras: Sequence[Camera]) -> dict[str, Any]:
 
 def load_initial_intrinsics(path: str | Path) -> Rig:
     """Starting intrinsics from a rig file or an intrinsics-only file (poses are ignored)."""
-    import json
 
     from recorder.rig import load_rig
 
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CalibrationError(path, "initial intrinsics file not found") from None
-    except json.JSONDecodeError as exc:
-        raise CalibrationError(path, f"not valid JSON ({exc.msg})") from None
+    data = read_json_object(path, CalibrationError, "initial intrinsics file not found")
     if isinstance(data, dict) and data.get("kind") == INTRINSICS_KIND:
         try:
             cams = tuple(

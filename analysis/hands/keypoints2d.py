@@ -26,7 +26,7 @@ import numpy as np
 
 from analysis.hands.hand_model import resolve
 from analysis.hands.slots import assign_slots, match_views
-from analysis.pipeline.context import StepContext
+from analysis.pipeline.context import StepContext, read_output_arrays
 from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
 from analysis.pipeline.sync import read_frame_sets
 from recorder.config import KeypointSettings
@@ -163,7 +163,9 @@ def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
     return lines
 
 
+LOADED_KEYS = ("views", "px", "score", "present", "dropped", "time_ns")  # the arrays of keypoints2d.npz later steps read
+
+
 def load(path: Path) -> dict[str, np.ndarray]:
-    """Read ``keypoints2d.npz``."""
-    with np.load(path, allow_pickle=False) as data:
-        return {k: data[k] for k in data.files}
+    """Read ``keypoints2d.npz``; a missing or broken file raises :class:`~recorder.errors.SessionError` naming it."""
+    return read_output_arrays(path, LOADED_KEYS)

@@ -21,7 +21,7 @@ from analysis.hands import keypoints2d
 from analysis.hands.fusion import OK, REASONS, FusionOptions, bone_lengths, fuse_points, refine_bones
 from analysis.hands.slots import steady_chirality
 from analysis.hands.smoothing import smooth
-from analysis.pipeline.context import StepContext
+from analysis.pipeline.context import StepContext, read_output_arrays, read_output_table
 from recorder.errors import SessionError
 from recorder.rig import Rig, reorder_rig
 
@@ -99,10 +99,14 @@ def _table(time_ns: np.ndarray, fused: dict[str, np.ndarray], X: np.ndarray, ext
 def read_keypoints3d(path: Path, all_hands: bool = False) -> dict[str, np.ndarray]:
     """Read a keypoints table back into ``(T, 21, ...)`` arrays of the right hand (slot 0), or
     ``(T, H, 21, ...)`` of every hand with ``all_hands``; ``X`` in metres."""
+    t = read_output_table(path)
     try:
-        t = pq.read_table(path)
-    except FileNotFoundError:
-        raise SessionError(path, "missing: run `asmcheck analyze` first") from None
+        return _keypoint_arrays(t, all_hands)
+    except (KeyError, ValueError) as exc:
+        raise SessionError(path, f"not a keypoints table written by asmcheck ({exc}); analyse the session with --force") from None
+
+
+def _keypoint_arrays(t: pa.Table, all_hands: bool) -> dict[str, np.ndarray]:
     H = int(t.column("hand").to_numpy().max()) + 1 if len(t) else 1
     T = len(t) // (21 * H)
     shape = (T, H, 21)
@@ -119,7 +123,7 @@ def read_keypoints3d(path: Path, all_hands: bool = False) -> dict[str, np.ndarra
 def run_fusion(ctx: StepContext) -> list[str]:
     """The ``keypoints3d`` step."""
     kp = keypoints2d.load(ctx.analysis_dir / keypoints2d.OUTPUT)
-    depth = np.load(ctx.analysis_dir / depth_step.OUTPUT, allow_pickle=False)["depth_mm"]
+    depth = read_output_arrays(ctx.analysis_dir / depth_step.OUTPUT, ["depth_mm"])["depth_mm"]
     views = [str(v) for v in kp["views"]]
     rig = reorder_rig(ctx.session.rig(), views)
     s = ctx.procedure.settings

@@ -9,13 +9,21 @@ the report lists it (:func:`read_damage`).
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from recorder.config import Procedure
+from recorder.errors import SessionError
+from recorder.file_reading import read_json_object
 from recorder.session import Session
 from recorder.video import DamagedSegment
+
+if TYPE_CHECKING:
+    import numpy as np
+    import pyarrow as pa
 
 DAMAGED = "damaged.json"
 
@@ -120,27 +128,49 @@ def read_damage(analysis_dir: Path) -> list[dict]:
 
 
 def _read_damage_file(path: Path) -> dict[str, list[dict]]:
-    from recorder.errors import SessionError
-
-    try:
-        record = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
+    if not path.exists():
         return {}
-    except json.JSONDecodeError as exc:
-        raise SessionError(path, f"not valid JSON ({exc}); delete it and analyse with --force") from None
-    if not isinstance(record, dict):
-        raise SessionError(path, "expected a JSON object; delete it and analyse with --force")
-    return record
+    try:
+        return read_json_object(path, SessionError)
+    except SessionError as exc:
+        raise SessionError(path, f"{exc.problem}; delete it and analyse with --force") from None
 
 
 def read_output_json(session_path: Path, name: str, missing_hint: str) -> dict:
-    """``SESSION/analysis/<name>`` parsed; a missing or broken file raises :class:`SessionError` naming it."""
-    from recorder.errors import SessionError
+    """``SESSION/analysis/<name>`` parsed as a JSON object; a missing or broken file raises
+    :class:`SessionError` naming it."""
+    return read_json_object(Path(session_path) / "analysis" / name, SessionError, f"missing: {missing_hint}")
 
-    path = Path(session_path) / "analysis" / name
+
+def read_output_table(path: Path, missing_hint: str = "run `asmcheck analyze` first") -> pa.Table:
+    """A step's Parquet output; a missing, truncated or foreign file raises :class:`SessionError` naming it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return pq.read_table(path)
     except FileNotFoundError:
         raise SessionError(path, f"missing: {missing_hint}") from None
-    except json.JSONDecodeError as exc:
-        raise SessionError(path, f"not valid JSON ({exc})") from None
+    except IsADirectoryError:
+        raise SessionError(path, "a folder, expected a Parquet file") from None
+    except (OSError, pa.ArrowException) as exc:
+        raise SessionError(path, f"not a Parquet table ({exc}); analyse the session with --force") from None
+
+
+def read_output_arrays(path: Path, keys: Sequence[str], missing_hint: str = "run `asmcheck analyze` first") -> dict[str, np.ndarray]:
+    """The arrays ``keys`` of a step's ``.npz`` output (or a template's); a missing, truncated or foreign
+    file, or one without those arrays, raises :class:`SessionError` naming it."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            absent = [k for k in keys if k not in data.files]
+            if absent:
+                raise SessionError(path, f"lacks the arrays {', '.join(absent)}; analyse the session with --force")
+            return {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise SessionError(path, f"missing: {missing_hint}") from None
+    except IsADirectoryError:
+        raise SessionError(path, "a folder, expected an .npz file") from None
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+        raise SessionError(path, f"not an .npz archive ({exc}); analyse the session with --force") from None

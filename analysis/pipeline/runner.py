@@ -3,7 +3,10 @@
 Each step is a function from a :class:`~analysis.pipeline.context.StepContext` to files in
 ``SESSION/analysis/``. After a step succeeds, the runner records a manifest
 (``analysis/.steps/<step>.json``) with the size and modification time of every input and output,
-the step's settings and its version. A later run skips the step while that manifest still matches;
+a BLAKE2b hash of every output, the step's settings and its version. A later run skips the step while
+that manifest still matches (an output edited in place, even keeping its size and time, reruns the step
+and so its dependants); a manifest that cannot be read (not UTF-8, not JSON, not an object) is out of
+date: the step reruns, with a warning.
 ``from_step`` reruns that step and all after it, ``force`` reruns everything. The damaged segments a
 step read past end its summary lines and go to ``analysis/damaged.json``
 (:mod:`analysis.pipeline.context`).
@@ -11,6 +14,7 @@ step read past end its summary lines and go to ``analysis/damaged.json``
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import time
@@ -25,7 +29,8 @@ from analysis.pipeline.context import StepContext, record_damage
 from analysis.stages import step as stages
 from analysis.verdict import actions, score, verdict
 from recorder.config import Procedure, load_procedure
-from recorder.errors import ConfigError
+from recorder.errors import ConfigError, SessionError
+from recorder.file_reading import read_json_object
 from recorder.session import Session, open_session
 
 logger = logging.getLogger(__name__)
@@ -187,11 +192,53 @@ def step_names(steps: Sequence[Step] = STEPS) -> list[str]:
 
 
 def _fingerprint(paths: Sequence[Path], root: Path) -> dict[str, list[int]]:
+    """``{path relative to root: [size bytes, mtime ns]}`` of each file."""
     out = {}
     for p in paths:
         st = p.stat()
         out[str(p.relative_to(root))] = [st.st_size, st.st_mtime_ns]
     return out
+
+
+HASH_CHUNK = 1 << 20  # bytes read at a time
+
+
+def content_hash(path: Path) -> str:
+    """The BLAKE2b hex digest of a file, read in 1 MiB chunks."""
+    digest = hashlib.blake2b()
+    with path.open("rb") as fh:
+        while chunk := fh.read(HASH_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _output_fingerprint(paths: Sequence[Path], root: Path) -> dict[str, list[int | str]]:
+    """``{path relative to root: [size bytes, mtime ns, BLAKE2b hex digest]}`` of each output."""
+    sizes = _fingerprint(paths, root)
+    return {rel: [*sizes[rel], content_hash(p)] for rel, p in zip(sizes, paths, strict=True)}
+
+
+def _outputs_match(recorded: Any, outputs: Sequence[Path], root: Path) -> bool:
+    """Whether the outputs are as the manifest recorded them: same size and time, then the same hash
+    (hashed only when size and time match)."""
+    if not isinstance(recorded, dict) or recorded.keys() != {str(p.relative_to(root)) for p in outputs}:
+        return False
+    for p in outputs:
+        entry = recorded[str(p.relative_to(root))]
+        if not isinstance(entry, list) or len(entry) != 3 or entry[:2] != _fingerprint([p], root)[str(p.relative_to(root))]:
+            return False
+        if entry[2] != content_hash(p):
+            return False
+    return True
+
+
+def _read_manifest(path: Path) -> dict[str, Any] | None:
+    """A step's manifest, or ``None`` (with a warning naming the file) where it cannot be read."""
+    try:
+        return read_json_object(path, SessionError)
+    except SessionError as exc:
+        logger.warning("%s; the step reruns", exc.message)
+        return None
 
 
 @dataclass
@@ -243,9 +290,8 @@ def why_run(session: Session, procedure: Procedure, step: Step) -> str | None:
     path = _manifest_path(session, step)
     if not path.exists():
         return "not run yet"
-    try:
-        recorded = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError:
+    recorded = _read_manifest(path)
+    if recorded is None:
         return "manifest unreadable"
     expected = _expected_manifest(session, procedure, step)
     if recorded.get("version") != expected["version"]:
@@ -257,7 +303,7 @@ def why_run(session: Session, procedure: Procedure, step: Step) -> str | None:
     outputs = [session.analysis_dir / name for name in step.outputs]
     if not all(p.exists() for p in outputs):
         return "outputs missing"
-    if recorded.get("outputs") != _fingerprint(outputs, session.path):
+    if not _outputs_match(recorded.get("outputs"), outputs, session.path):
         return "outputs changed"
     return None
 
@@ -355,7 +401,7 @@ def run_pipeline(
         record_damage(session, step.name, ctx.damaged)
         lines = [*lines, *(d.message for d in ctx.damaged)]
         manifest = _expected_manifest(session, procedure, step)
-        manifest["outputs"] = _fingerprint([session.analysis_dir / n for n in step.outputs], session.path)
+        manifest["outputs"] = _output_fingerprint([session.analysis_dir / n for n in step.outputs], session.path)
         tmp = _manifest_path(session, step).with_suffix(".tmp")
         tmp.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
         tmp.replace(_manifest_path(session, step))

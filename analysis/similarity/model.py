@@ -26,6 +26,7 @@ from analysis.model_checks import check_fits, read_state_dict, schema_problem, s
 from analysis.similarity.features import THESIS_NORMALISATION, Normalisation, batch_features, best_threshold, draw_pairs, pair_metrics, resample
 from analysis.similarity.motion_data import Motion
 from recorder.errors import AsmcheckError, ModelError
+from recorder.file_reading import read_json_object
 
 logger = logging.getLogger(__name__)
 
@@ -331,12 +332,7 @@ def load_model(folder: Path) -> SimilarityModel:
     path = folder / CONFIG
     if not folder.is_dir():
         raise ModelError(folder, "not a folder: expected a folder written by `asmcheck train similarity`")
-    try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ModelError(path, "missing: not a folder written by `asmcheck train similarity`") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelError(path, f"not valid JSON ({exc})") from None
+    meta = read_json_object(path, ModelError, "missing: not a folder written by `asmcheck train similarity`")
     try:
         saved = SavedModel.model_validate(meta)
     except ValidationError as exc:

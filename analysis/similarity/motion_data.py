@@ -19,6 +19,7 @@ import numpy as np
 
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
+from recorder.file_reading import read_text
 
 logger = logging.getLogger(__name__)
 
@@ -61,10 +62,7 @@ def read_fpha_skeleton(path: Path) -> np.ndarray:
     AsmcheckError
         The file is empty or not 1 + 63 numbers per line.
     """
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise AsmcheckError(path, f"cannot be read ({exc})") from None
+    text = read_text(path, AsmcheckError)
     if not text.strip():
         raise AsmcheckError(path, "empty")
     try:

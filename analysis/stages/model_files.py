@@ -13,7 +13,6 @@ them by name and shape (:mod:`analysis.model_checks`) before they are loaded. Ea
 
 from __future__ import annotations
 
-import json
 import logging
 from functools import cache
 from pathlib import Path, PurePosixPath, PureWindowsPath
@@ -23,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from analysis.model_checks import SUFFIXES, check_fits, read_state_dict, schema_problem, shapes
 from recorder.errors import ModelError
+from recorder.file_reading import read_json_object
 
 if TYPE_CHECKING:
     import torch
@@ -81,13 +81,8 @@ def read_manifest(folder: Path) -> Manifest:
     path = folder / MANIFEST
     if not folder.is_dir():
         raise ModelError(folder, "not a folder: expected a folder written by `asmcheck train stages`")
-    try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ModelError(path, "missing: not a folder written by `asmcheck train stages`") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelError(path, f"not readable as JSON ({exc})") from None
-    if isinstance(raw, dict) and "roi" not in raw:
+    raw = read_json_object(path, ModelError, "missing: not a folder written by `asmcheck train stages`")
+    if "roi" not in raw:
         raise ModelError(path, "has no crop box ('roi'): written by an older asmcheck; train the models again")
     try:
         manifest = Manifest.model_validate(raw)

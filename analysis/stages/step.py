@@ -16,11 +16,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from analysis.pipeline.context import StepContext
+from analysis.pipeline.context import StepContext, read_output_json, read_output_table
 from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
 from analysis.pipeline.sync import read_frame_sets
 from analysis.stages.inference import infer, prepare_views
 from analysis.stages.models import StageModels
+from recorder.errors import SessionError
 
 OUTPUT = "stages.parquet"
 TRANSITIONS = "stages.json"
@@ -55,5 +56,15 @@ def run(ctx: StepContext) -> list[str]:
 
 def read_stages(path: Path) -> dict[str, np.ndarray]:
     """``stages.parquet`` as arrays."""
-    t = pq.read_table(path)
+    t = read_output_table(path)
     return {c: t.column(c).to_numpy(zero_copy_only=False) for c in t.column_names}
+
+
+def read_transitions(session_path: Path) -> list[dict]:
+    """The stage transitions of ``analysis/stages.json``; a missing or broken file raises
+    :class:`~recorder.errors.SessionError` naming it."""
+    record = read_output_json(session_path, TRANSITIONS, "analyse the session with stage models first (`asmcheck analyze`)")
+    transitions = record.get("transitions")
+    if not isinstance(transitions, list):
+        raise SessionError(Path(session_path) / "analysis" / TRANSITIONS, "transitions: expected a list; analyse the session with --force")
+    return transitions

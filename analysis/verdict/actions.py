@@ -23,7 +23,7 @@ from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline.context import StepContext, read_output_json
 from analysis.stages.step import OUTPUT as STAGES
-from analysis.stages.step import TRANSITIONS, read_stages
+from analysis.stages.step import read_stages, read_transitions
 from recorder.config import Procedure, WorkArea
 
 OUTPUT = "actions.json"
@@ -141,7 +141,7 @@ def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndar
 def run(ctx: StepContext) -> list[str]:
     """The pipeline step (see the module docstring)."""
     stages = read_stages(ctx.analysis_dir / STAGES)
-    transitions = json.loads((ctx.analysis_dir / TRANSITIONS).read_text(encoding="utf-8"))["transitions"]
+    transitions = read_transitions(ctx.session.path)
     palm = None
     kp_path = ctx.analysis_dir / KEYPOINTS
     if kp_path.exists():

@@ -17,9 +17,11 @@ import numpy as np
 
 from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
+from analysis.pipeline.context import read_output_arrays
 from analysis.verdict import actions as actions_step
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
+from recorder.file_reading import read_json_object
 
 TEMPLATE = "template.json"
 JOINTS = "actions.npz"
@@ -95,10 +97,11 @@ def load_template(procedure: Procedure, root: Path | None = None) -> Template | 
     path = folder / TEMPLATE
     if not path.exists():
         return None
+    meta = read_json_object(path, AsmcheckError)
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-        data = np.load(folder / JOINTS, allow_pickle=False)
-    except (OSError, json.JSONDecodeError, ValueError) as exc:
-        raise AsmcheckError(path, f"unreadable template ({exc})") from None
-    actions = {int(act["action"]): act for act in meta["actions"]}
-    return Template(folder, Path(meta["session"]), actions, {k: data[f"action_{k}"] for k in actions})
+        actions = {int(act["action"]): act for act in meta["actions"]}
+        session = Path(meta["session"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise AsmcheckError(path, f"not a template written by asmcheck ({type(exc).__name__}: {exc})") from None
+    data = read_output_arrays(folder / JOINTS, [f"action_{k}" for k in actions], "register the template again (`asmcheck template add`)")
+    return Template(folder, session, actions, {k: data[f"action_{k}"] for k in actions})

@@ -19,7 +19,7 @@ import numpy as np
 from analysis.pipeline.context import StepContext, read_damage, read_output_json
 from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
 from analysis.pipeline.sync import read_frame_sets
-from analysis.stages.step import TRANSITIONS
+from analysis.stages.step import read_transitions
 from analysis.verdict import actions as actions_step
 from analysis.verdict import score as score_step
 from recorder.config import Procedure
@@ -94,7 +94,7 @@ def missing(procedure: Procedure) -> str | None:
 
 def run(ctx: StepContext) -> list[str]:
     """The pipeline step (see the module docstring)."""
-    transitions = json.loads((ctx.analysis_dir / TRANSITIONS).read_text(encoding="utf-8"))["transitions"]
+    transitions = read_transitions(ctx.session.path)
     acts = actions_step.read_actions(ctx.session.path)
     scores = score_step.read_scores(ctx.session.path)
     t = read_frame_sets(ctx.analysis_dir / SYNC_OUTPUT).time_ns

@@ -13,12 +13,12 @@ simulator's renderer.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from recorder.errors import AsmcheckError
+from recorder.file_reading import read_json_object
 
 TRUTH_DIR = "ground_truth"
 TRUTH_JSON = "truth.json"
@@ -67,10 +67,7 @@ def truth_json(session: str | Path) -> dict:
     AsmcheckError
         The session has no simulator truth.
     """
-    path = truth_path(session)
-    if not path.is_file():
-        raise AsmcheckError(path, "missing: the session has no simulator ground truth")
-    return json.loads(path.read_text(encoding="utf-8"))
+    return read_json_object(truth_path(session), AsmcheckError, "missing: the session has no simulator ground truth")
 
 
 def truth_deviations(session: str | Path) -> list[dict]:
@@ -79,10 +76,7 @@ def truth_deviations(session: str | Path) -> list[dict]:
     path = truth_path(session)
     if not path.is_file():
         return []
-    try:
-        return list(truth_json(session).get("deviations", []))
-    except json.JSONDecodeError as exc:
-        raise AsmcheckError(path, f"corrupt JSON ({exc.msg})") from None
+    return list(truth_json(session).get("deviations", []))
 
 
 def wrong_motion_actions(session: str | Path) -> set[int]:

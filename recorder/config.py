@@ -33,7 +33,6 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 PROCEDURE_SCHEMA_VERSION = 1
 
 
-
 def _setting(default: Any, help: str, *, min: float | None = None, max: float | None = None, min_exclusive: bool = False) -> Any:
     """A dataclass field with a help text and an optional numeric range."""
     return field(default=default, metadata={"help": help, "min": min, "max": max, "min_exclusive": min_exclusive})
@@ -87,8 +86,7 @@ class SmoothingSettings:
     window: int = _setting(5, "window size W in frame sets (thesis: 5)", min=1)
     method: Literal["trailing-mean", "savgol", "none"] = _setting(
         "savgol",
-        "savgol (default): a centred Savitzky-Golay filter of order 2 over 2W-1 frame sets; trailing-mean: the mean of the last W "
-        "frame sets (thesis); none",
+        "savgol (default): a centred Savitzky-Golay filter of order 2 over 2W-1 frame sets; trailing-mean: the mean of the last W frame sets (thesis); none",
     )
     max_gap: int = _setting(5, "gaps up to this many frame sets are bridged by the smoother; longer ones stay NaN", min=0)
 
@@ -241,6 +239,7 @@ class Procedure:
 
 
 # --- TOML -> dataclasses ---------------------------------------------------------------------
+
 
 def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)

@@ -26,6 +26,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+
 def rebase(cams: list[Camera], world: str) -> Rig:
     """A rig whose world frame is camera ``world``: every pose re-expressed relative to it."""
     names = [c.name for c in cams]

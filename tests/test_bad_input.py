@@ -23,7 +23,7 @@ import pytest
 from conftest import REPO, assert_one_line_error, damage_segment, run_cli, write_session
 from motion_fakes import motion, write_fpha
 
-pytestmark = pytest.mark.slow  # some 50 processes: about a minute on a 2-core x86 CPU
+pytestmark = pytest.mark.slow  # 55 processes: about 90 s on a 2-core x86 CPU shared with other work
 
 SHIPPED = REPO / "asmcheck" / "models"
 NOT_UTF8 = b'{"schema_version": 1, "name": "\xff\xfe"}'
@@ -158,7 +158,7 @@ def similarity_model(edit: Callable[[Path], Path]) -> Callable[[Path], tuple[lis
 def analyze_with_stage_models(edit: Callable[[Path], Path]) -> Callable[[Path], tuple[list, Path]]:
     def make(folder: Path) -> tuple[list, Path]:
         models = Path(shutil.copytree(SHIPPED / "stages", folder / "stages"))
-        return ["info", "--set", f"settings.stages.models='{models}'", session(folder)], edit(models)
+        return ["analyze", "--set", f"settings.stages.models='{models}'", session(folder)], edit(models)
 
     return make
 
@@ -222,7 +222,7 @@ FAULTS: dict[str, Fault] = {
     "stages-pickle-payload": Fault(stage_models(lambda m: pickle_payload(m / "model_0.pt")), "holds Python objects beyond tensors"),
     "stages-weights-missing": Fault(stage_models(lambda m: (m / "model_0.pt").unlink() or m / "model_0.pt"), "missing"),
     "stages-a-file": Fault(stage_models(lambda m: write(m, "a file")), "not a folder"),
-    "stages-via-set": Fault(analyze_with_stage_models(replace("manifest.json", NOT_UTF8)), None),
+    "stages-via-set": Fault(analyze_with_stage_models(replace("manifest.json", NOT_UTF8)), "not UTF-8 text"),
     # similarity model folders
     "similarity-json-not-utf8": Fault(similarity_model(replace("model.json", NOT_UTF8)), "not UTF-8 text"),
     "similarity-json-list": Fault(similarity_model(replace("model.json", "[]")), "expected a JSON object, got a list"),
@@ -231,7 +231,7 @@ FAULTS: dict[str, Fault] = {
     # settings on the command line
     "set-unknown-key": Fault(lambda f: (["info", "--set", "settings.smoothing.windw=3"], None), "unknown key 'settings.smoothing.windw'"),
     "set-wrong-type": Fault(lambda f: (["info", "--set", "settings.smoothing.window='wide'"], None), "settings.smoothing.window"),
-    "set-bad-syntax": Fault(lambda f: (["info", "--set", "settings.smoothing.window"], None), "--set settings.smoothing.window"),
+    "set-bad-syntax": Fault(lambda f: (["info", "--set", "settings.smoothing.window"], None), "--set 'settings.smoothing.window': expected KEY=VALUE"),
     # usage errors of the parser
     "usage-bad-choice": Fault(lambda f: (["eval", "similarity", "--protocol", "c"], None), None),
     "usage-jobs-zero": Fault(lambda f: (["analyze", "--jobs", "0", f], None), None),
@@ -251,7 +251,6 @@ FAULTS: dict[str, Fault] = {
     "export-garbage-keypoints": Fault(analysed_output("keypoints3d.parquet", b"PAR1 not parquet", "export", "SESSION", "--csv", "OUT"), "not a Parquet table"),
     "template-actions-not-utf8": Fault(analysed_output("actions.json", NOT_UTF8, "template", "add", "SESSION"), "not UTF-8 text"),
     "template-actions-list": Fault(analysed_output("actions.json", "[]", "template", "add", "SESSION"), "expected a JSON object, got a list"),
-    "info-damage-record-not-utf8": Fault(analysed_output("damaged.json", NOT_UTF8, "export", "SESSION", "--csv", "OUT"), None),
 }
 
 
@@ -337,9 +336,9 @@ def test_a_damaged_segment_is_tolerated_and_reported(tmp_path: Path, stream: str
     s = write_session(tmp_path / "s", n_frames=40)
     path = damage_segment(s, stream, how)
     before = folder_hash(s)
-    result = run_cli("info", s)
+    result = run_cli("review", s, "--save", tmp_path / "out.rrd")
     assert result.returncode in (0, 1) and "Traceback" not in result.stderr, result.stderr
-    assert str(path) in result.stdout + result.stderr and "damaged segment" in result.stdout + result.stderr
+    assert f"{path}: damaged segment" in result.stdout
     assert folder_hash(s) == before
 
 
@@ -349,3 +348,26 @@ def test_a_torn_events_log_line_is_left_out(tmp_path: Path) -> None:
         fh.write(b'{"kind": "\xff"}\n')
     result = run_cli("info", s)
     assert result.returncode == 0 and "Traceback" not in result.stderr, result.stderr
+
+
+def test_an_output_edited_in_place_reruns_its_step_and_dependants(tmp_path: Path) -> None:
+    from analysis.pipeline.runner import Step, run_pipeline
+
+    def writer(name: str, source: str | None) -> Step:
+        def run(ctx) -> list[str]:
+            text = "first" if source is None else (ctx.analysis_dir / source).read_text()
+            ctx.output(name).write_text(text.upper())
+            return []
+
+        return Step(name.split(".")[0], "test step", (name,), lambda s: [] if source is None else [s.analysis_dir / source], lambda p: {}, run)
+
+    steps = (writer("a.txt", None), writer("b.txt", "a.txt"), writer("c.txt", "b.txt"))
+    s = write_session(tmp_path / "s", n_frames=5)
+    assert [o.status for o in run_pipeline(s, steps=steps)] == ["ran"] * 3
+    assert [o.reason for o in run_pipeline(s, steps=steps)] == ["up to date"] * 3
+    out = s / "analysis" / "a.txt"
+    st = out.stat()
+    out.write_text("FIRsT")  # same size
+    os.utime(out, ns=(st.st_atime_ns, st.st_mtime_ns))  # same time
+    assert [(o.status, o.reason) for o in run_pipeline(s, steps=steps)] == [("ran", "outputs changed"), ("ran", "inputs changed"), ("ran", "inputs changed")]
+    assert out.read_text() == "FIRST"

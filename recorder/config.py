@@ -33,7 +33,6 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 PROCEDURE_SCHEMA_VERSION = 1
 
 
-
 def _setting(default: Any, help: str, *, min: float | None = None, max: float | None = None, min_exclusive: bool = False) -> Any:
     """A dataclass field with a help text and an optional numeric range."""
     return field(default=default, metadata={"help": help, "min": min, "max": max, "min_exclusive": min_exclusive})
@@ -87,8 +86,7 @@ class SmoothingSettings:
     window: int = _setting(5, "window size W in frame sets (thesis: 5)", min=1)
     method: Literal["trailing-mean", "savgol", "none"] = _setting(
         "savgol",
-        "savgol (default): a centred Savitzky-Golay filter of order 2 over 2W-1 frame sets; trailing-mean: the mean of the last W "
-        "frame sets (thesis); none",
+        "savgol (default): a centred Savitzky-Golay filter of order 2 over 2W-1 frame sets; trailing-mean: the mean of the last W frame sets (thesis); none",
     )
     max_gap: int = _setting(5, "gaps up to this many frame sets are bridged by the smoother; longer ones stay NaN", min=0)
 
@@ -241,6 +239,7 @@ class Procedure:
 
 
 # --- TOML -> dataclasses ---------------------------------------------------------------------
+
 
 def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
@@ -423,8 +422,12 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(path, "procedure file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(path, "a folder, expected a procedure file") from None
     except OSError as exc:
         raise ConfigError(path, f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, f"not valid TOML: {exc}") from None
 

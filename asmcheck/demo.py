@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from analysis.pipeline.workers import worker_pool
 from recorder.errors import AsmcheckError
 
 logger = logging.getLogger(__name__)
@@ -123,7 +123,7 @@ def simulate_all(out: Path, jobs: int, say: Callable[[str], None]) -> None:
             logger.warning("%s: incomplete, simulated again", out / s.name)
             shutil.rmtree(out / s.name)
     say(f"simulating {len(todo)} sessions ({jobs} at a time) ...")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with worker_pool(jobs) as pool:
         futures = [pool.submit(_simulate, out / s.name, s) for s in todo]
         for fut in as_completed(futures):
             say(f"  simulated {fut.result()}")

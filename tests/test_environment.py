@@ -46,6 +46,7 @@ RANKS = {
     "calib_data": 0,
     "recorder": 1,
     "analysis.pipeline.context": 2,
+    "analysis.pipeline.workers": 2,
     "analysis.pipeline.sync": 3,
     "analysis.calibration": 4,
     "analysis.hands": 4,

@@ -13,9 +13,8 @@ the world camera (epipolar check, :func:`analysis.hands.slots.match_views`).
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from analysis.hands.slots import assign_slots, match_views
 from analysis.pipeline.context import StepContext
 from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
 from analysis.pipeline.sync import read_frame_sets
+from analysis.pipeline.workers import worker_pool
 from recorder.config import KeypointSettings
 from recorder.rig import reorder_rig
 
@@ -114,8 +114,7 @@ def run(ctx: StepContext, hand_model: str | Path | None = None) -> list[str]:
     results: dict[str, StreamKeypoints] = {}
     workers = max(1, min(len(views), ctx.workers or os.cpu_count() or 1))
     log = str(ctx.analysis_dir / "mediapipe.log")
-    # spawn, not fork: forking a process that already runs threads (PyAV, MediaPipe) can deadlock the child
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with worker_pool(workers) as pool:
         futures = {pool.submit(detect_stream, str(session.path), streams[v], str(model.path), settings, log): v for v in views}
         for done, fut in enumerate(as_completed(futures)):
             results[futures[fut]] = fut.result()

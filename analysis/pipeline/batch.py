@@ -15,16 +15,16 @@ from __future__ import annotations
 
 import importlib
 import logging
-import multiprocessing
 import os
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from analysis.pipeline.workers import worker_pool
 from recorder.errors import AsmcheckError, SessionError
 
 logger = logging.getLogger(__name__)
@@ -178,8 +178,7 @@ def analyze_sessions(
     workers = max(1, (os.cpu_count() or 1) // jobs)
     kwargs = {"steps": steps, "procedure_path": procedure_path, "overrides": tuple(overrides), "force": force, "hand_model": hand_model, "workers": workers}
     results: dict[Path, SessionResult] = {}
-    # spawn, not fork: the workers start their own process pools and MediaPipe threads
-    with ProcessPoolExecutor(max_workers=min(jobs, len(sessions)) or 1, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with worker_pool(min(jobs, len(sessions)) or 1) as pool:
         futures = {pool.submit(analyze_one, Path(s), **kwargs): Path(s) for s in sessions}
         for fut in as_completed(futures):
             path = futures[fut]

@@ -3,7 +3,8 @@
 Each command group is a module of :mod:`asmcheck.commands`, registered here. Heavy imports (torch,
 ultralytics, mediapipe, rerun) happen inside the commands that need them, so ``asmcheck --help``
 and the recorder stay light. Errors derived from :class:`recorder.errors.AsmcheckError` become one
-line on stderr and exit code 2 in :func:`main`, and only there; ``--debug`` shows the traceback instead.
+line on stderr and exit code 2 in :func:`main`, and only there, as does an ``OSError`` about a file
+(e.g. an output folder that is read-only: the line names the file); ``--debug`` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ app.command("export")(export_keypoints)
 
 
 def main() -> None:
-    """Console-script entry point: runs the app and turns AsmcheckError into one line on stderr and its exit code (2)."""
+    """Console-script entry point: runs the app and turns AsmcheckError, or an OSError naming a file, into one line
+    on stderr and exit code 2."""
     try:
         app()
     except AsmcheckError as exc:
@@ -74,6 +76,11 @@ def main() -> None:
             raise
         typer.echo(f"asmcheck: error: {exc.message}", err=True)
         sys.exit(exc.exit_code)
+    except OSError as exc:
+        if _state["debug"] or exc.filename is None:
+            raise
+        typer.echo(f"asmcheck: error: {exc.filename}: {exc.strerror or exc}", err=True)
+        sys.exit(AsmcheckError.exit_code)
     except KeyboardInterrupt:
         typer.echo("asmcheck: interrupted", err=True)
         sys.exit(130)

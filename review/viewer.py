@@ -88,10 +88,19 @@ def open_native(path: Path) -> subprocess.Popen:
 
 
 def free_port(bind: str = LOOPBACK) -> int:
-    """A TCP port that is free on ``bind`` now."""
-    with socket.socket() as s:
-        s.bind((bind, 0))
-        return int(s.getsockname()[1])
+    """A TCP port that is free on ``bind`` now (binding is local: nothing is sent anywhere).
+
+    Raises
+    ------
+    AsmcheckError
+        Where ``bind`` is no address of this computer (or not an address at all).
+    """
+    try:
+        with socket.socket() as s:
+            s.bind((bind, 0))
+            return int(s.getsockname()[1])
+    except OSError as exc:
+        raise AsmcheckError(None, f"--bind {bind}: cannot listen on that address ({exc.strerror or exc})") from None
 
 
 def stop_process(process: subprocess.Popen) -> None:
@@ -140,6 +149,7 @@ def serve(path: Path, bind: str = LOOPBACK, grpc_port: int = 0, web_port: int = 
     Ports 0 pick free ones. Returns once both listen; the URL opens the viewer on the recording.
     """
     check_rrd(path)
+    free_port(bind)  # an address this computer does not have fails here, before any connection is tried
     grpc_port = grpc_port or free_port(bind)
     web_port = web_port or free_port(bind)
     cmd = [str(rerun_binary()), "--serve-web", str(path), "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port)]
@@ -150,9 +160,12 @@ def serve(path: Path, bind: str = LOOPBACK, grpc_port: int = 0, web_port: int = 
     try:
         wait_listening(host, grpc_port, process, timeout_s)
         wait_listening(host, web_port, process, timeout_s)
-    except AsmcheckError as exc:
+    except BaseException as exc:
         process.kill()
         process.wait()
+        if not isinstance(exc, AsmcheckError):  # interrupted while starting
+            log.close()
+            raise
         log.seek(0)
         tail = log.read().decode(errors="replace").strip().splitlines()[-1:]
         log.close()

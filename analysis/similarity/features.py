@@ -13,6 +13,7 @@ import numpy as np
 
 from analysis.similarity.motion_data import Motion
 from recorder.arrays import check_shape
+from recorder.errors import AsmcheckError
 
 FEATURES = 63
 
@@ -121,12 +122,20 @@ def batch_features(motions: Sequence[Motion], norm: Normalisation) -> tuple[np.n
 
 def draw_pairs(labels: Sequence[str], n_pairs: int, rng: np.random.Generator) -> np.ndarray:
     """``(n_pairs, 3)`` int rows ``i, j, same`` over items with these labels: half same-label pairs
-    (two different items of one label), half different-label pairs, in random order."""
+    (two different items of one label), half different-label pairs, in random order.
+
+    Raises
+    ------
+    AsmcheckError
+        Where the labels make no such pairs: fewer than two labels, or no label with two items.
+    """
     labels = np.asarray(labels)
     by = {lab: np.flatnonzero(labels == lab) for lab in np.unique(labels)}
     multi = [lab for lab, idx in by.items() if len(idx) >= 2]
     if not multi or len(by) < 2:
-        raise ValueError("need at least one label with two items and two labels")
+        raise AsmcheckError(
+            None, f"too few actions to pair: {len(labels)} sequence(s) of {len(by)} action(s); need two actions, one of them with two sequences"
+        )
     n_same = n_pairs // 2
     rows = []
     for _ in range(n_same):

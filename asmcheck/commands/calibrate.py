@@ -7,7 +7,17 @@ from typing import Annotated
 
 import typer
 
-from asmcheck.commands.options import DistortionModel, ExportFormat, ForceOpt, ImportFormat, PatternOpt, SquareOpt, defaults_to, refuse_overwrite
+from asmcheck.commands.options import (
+    DistortionModel,
+    ExportFormat,
+    ForceOpt,
+    ImportFormat,
+    PatternOpt,
+    SquareOpt,
+    check_writable,
+    defaults_to,
+    refuse_overwrite,
+)
 from asmcheck.commands.progress import progress_bar
 from recorder.errors import AsmcheckError
 
@@ -34,7 +44,10 @@ def calibrate_run(
     ],
     pattern: PatternOpt = "9x6",
     square_mm: SquareOpt = 25.0,
-    out: Annotated[Path | None, typer.Option(help="Rig JSON to write (default: calib_data/<DIR name>.json in the package).", show_default=False)] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Rig JSON to write (default: <DIR name>.json, or <DIR name>_intrinsics.json, in the working directory).", show_default=False),
+    ] = None,
     intrinsics_only: Annotated[
         bool, typer.Option(help="Calibrate each camera's intrinsics only (writes an intrinsics file, not a rig), e.g. before the cameras are mounted.")
     ] = False,
@@ -58,7 +71,6 @@ def calibrate_run(
     import json
     from dataclasses import replace
 
-    import calib_data
     from analysis.calibration.boards import CalibSettings
     from analysis.calibration.calibrate import calibrate_rig
     from analysis.calibration.intrinsics_file import intrinsics_to_dict, load_initial_intrinsics
@@ -67,9 +79,10 @@ def calibrate_run(
     from recorder.sim.calibration import parse_pattern
 
     settings = CalibSettings(parse_pattern(pattern), square_mm, model.value, min_images, blur_ratio, outlier_px, world, intrinsics_only=intrinsics_only)
-    target = out if out is not None else Path(calib_data.__file__).with_name(f"{folder.name}{'_intrinsics' if intrinsics_only else ''}.json")
+    target = out if out is not None else Path(f"{folder.resolve().name}{'_intrinsics' if intrinsics_only else ''}.json")
     report_path = target.with_name(f"{target.stem}.calibration_report.json")
     refuse_overwrite(target, force)
+    check_writable(target)
     start = load_initial_intrinsics(initial) if initial is not None else None
     with progress_bar("detect") as bar:
         task = bar.add_task("detect", total=None)

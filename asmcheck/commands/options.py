@@ -201,6 +201,19 @@ def refuse_overwrite(path: Path, force: bool) -> None:
         raise AsmcheckError(path, "already exists; pass --force to replace it (nothing was overwritten)")
 
 
+def check_writable(path: Path) -> None:
+    """Whether a file can be written at ``path``, tried before long work: its folder is made (as the
+    write would) and a hidden probe file created and removed there; an ``OSError`` becomes one line."""
+    import tempfile
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".probe"):
+            pass
+    except OSError as exc:
+        raise AsmcheckError(path, f"cannot be written ({exc.strerror or exc})") from None
+
+
 def load_motions(specs: Sequence[str]) -> list:
     """The motions ``--data`` names, every spec's in order."""
     from analysis.verdict.motion_sources import load_data

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -46,12 +49,30 @@ def review(
         viewer.open_native(rrd)
         typer.echo(f"opened {rrd} in the Rerun viewer")
         return
-    server = viewer.serve(rrd, bind=bind, grpc_port=port, web_port=web_port)
-    typer.echo(f"serving {rrd} on {bind}\nopen {server.url}\n(Ctrl-C stops)")
+    with _stop_signals_interrupt():
+        server = viewer.serve(rrd, bind=bind, grpc_port=port, web_port=web_port)
+        typer.echo(f"serving {rrd} on {bind}\nopen {server.url}\n(Ctrl-C stops)")
+        try:
+            server.process.wait()
+        finally:
+            server.stop()
+
+
+@contextmanager
+def _stop_signals_interrupt() -> Iterator[None]:
+    """Within the block, SIGTERM and SIGHUP (where the platform has it) interrupt as Ctrl-C (SIGINT) does,
+    so that the server is stopped by the same cleanup; the previous handlers are restored after it."""
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signums = [signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
+    previous = {s: signal.signal(s, interrupt) for s in signums}
     try:
-        server.process.wait()
+        yield
     finally:
-        server.stop()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _save(session: Path, save: Path, force: bool, procedure: Path | None, settings: list[str] | None) -> None:

@@ -162,3 +162,23 @@ def test_bad_choices_and_removed_options_are_usage_errors(args, tmp_path: Path) 
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "Usage:" in result.stderr
     assert not (tmp_path / "OUT").exists() and not (tmp_path / "O").exists()
+
+
+def test_an_output_that_cannot_be_written_is_one_line(tmp_path: Path) -> None:
+    """An OSError on writing an output (here its folder is a file) is one line naming the path, exit code 2."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    out = blocker / "rig.txt"
+    _one_line_error(run("calibrate", "export", str(REPO / "calib_data" / "default_rig.json"), "--format", "anipose", "--out", str(out)), str(out))
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="needs POSIX permissions that bind (not root)")
+def test_a_read_only_output_folder_is_one_line(tmp_path: Path) -> None:
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o500)
+    try:
+        out = folder / "rig.txt"
+        _one_line_error(run("calibrate", "export", str(REPO / "calib_data" / "default_rig.json"), "--format", "anipose", "--out", str(out)), str(out))
+    finally:
+        folder.chmod(0o700)

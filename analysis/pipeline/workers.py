@@ -39,6 +39,4 @@ def die_with_parent(parent_pid: int) -> None:
 
 def worker_pool(max_workers: int) -> ProcessPoolExecutor:
     """A pool of ``max_workers`` spawned processes that die with this one (Linux; see the module docstring)."""
-    return ProcessPoolExecutor(
-        max_workers=max_workers, mp_context=multiprocessing.get_context("spawn"), initializer=die_with_parent, initargs=(os.getpid(),)
-    )
+    return ProcessPoolExecutor(max_workers=max_workers, mp_context=multiprocessing.get_context("spawn"), initializer=die_with_parent, initargs=(os.getpid(),))

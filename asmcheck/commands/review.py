@@ -43,6 +43,8 @@ def review(
     from review import viewer
     from review.build import OUTPUT, STEP
 
+    if serve:
+        viewer.free_port(bind)  # an address this computer lacks is an error before the recording is written
     run_pipeline(session, steps=(STEP,), procedure_path=procedure, overrides=settings or (), reporter=StepReporter())
     rrd = Path(session) / "analysis" / OUTPUT
     if not serve:

@@ -3,8 +3,13 @@ loopback and rendered by headless Chromium."""
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
+import socket
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -247,3 +252,52 @@ def test_scores_and_verdict_are_logged(tmp_path: Path) -> None:
     assert sims.column("frame").to_pylist() == [20] and sims.column(f"/{layout.SCORES}:Scalars:scalars").to_pylist() == [[0.9]]
     verdict = store.reader(index="frame", contents=f"/{layout.VERDICT}").to_arrow_table().column(f"/{layout.VERDICT}:TextLog:text").to_pylist()
     assert verdict == [["VERDICT: FAIL\n  action 2 (b): hand fused in 10%"]]
+
+
+def _asmcheck(*args: str | Path, **popen) -> subprocess.Popen:
+    """The real command line in a new process, this tree's code first."""
+    env = {**os.environ, "COLUMNS": "200", "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.Popen([sys.executable, "-m", "asmcheck", *map(str, args)], env=env, cwd=REPO, **popen)
+
+
+def test_serve_on_an_address_of_no_interface_is_one_line(session_dir: Path) -> None:
+    """Binding is tried locally first: an address this computer lacks fails before anything is sent or written."""
+    r = _asmcheck("review", session_dir, "--serve", "--bind", "10.255.255.1", stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _, err = r.communicate(timeout=120)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("asmcheck: error: --bind 10.255.255.1: cannot listen on that address (")
+    assert not (session_dir / "analysis" / "review.rrd").exists()
+
+
+@needs_hand_model
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_serve_stops_the_server_on_sigterm_and_sighup(analysed_session, tmp_path: Path, signum: int) -> None:
+    """SIGTERM or SIGHUP of `review --serve` stops the Rerun server as Ctrl-C does: ports free, no process left, one line."""
+    import psutil
+
+    from review.viewer import free_port
+
+    session = tmp_path / "s"
+    shutil.copytree(analysed_session.path, session)
+    grpc_port, web_port = free_port(), free_port()
+    log, errors = tmp_path / "out.txt", tmp_path / "err.txt"
+    with open(log, "w") as out, open(errors, "w") as err_file:
+        args = ("review", session, "--serve", "--port", grpc_port, "--web-port", web_port, "--set", DETECTION)
+        proc = _asmcheck(*args, stdout=out, stderr=err_file)
+    deadline = time.monotonic() + 300
+    while "open http" not in log.read_text() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert "open http" in log.read_text(), log.read_text()
+    children = psutil.Process(proc.pid).children(recursive=True)
+    assert children, "no rerun server process"
+    proc.send_signal(signum)
+    proc.wait(timeout=15)
+    err = errors.read_text()
+    assert err.strip().splitlines()[-1] == "asmcheck: interrupted" and "Traceback" not in err, err
+    _, alive = psutil.wait_procs(children, timeout=5)
+    assert alive == []
+    for port in (grpc_port, web_port):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))  # free again

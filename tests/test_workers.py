@@ -1,0 +1,96 @@
+"""Process pools: a parent killed by SIGKILL (or the OOM killer) leaves no worker running (Linux)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+from conftest import DETECTION, REPO, needs_hand_model
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's (not guaranteed elsewhere)")
+
+POOL = textwrap.dedent(
+    """
+    import time
+    from analysis.pipeline.workers import worker_pool
+
+    with worker_pool(2) as pool:
+        for f in [pool.submit(time.sleep, 60) for _ in range(2)]:
+            pass
+        print("started", flush=True)
+        time.sleep(60)
+    """
+)
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "COLUMNS": "200", "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+
+
+def _kill_and_wait(proc: subprocess.Popen, children: list[psutil.Process]) -> list[psutil.Process]:
+    """SIGKILL ``proc``; the children still alive 5 s later."""
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    _, alive = psutil.wait_procs(children, timeout=5)
+    return alive
+
+
+def _workers(proc: subprocess.Popen, count: int, timeout_s: float) -> list[psutil.Process]:
+    """The process tree below ``proc`` once it holds ``count`` spawned pool workers."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        children = psutil.Process(proc.pid).children(recursive=True)
+        try:
+            spawned = [c for c in children if "spawn_main" in " ".join(c.cmdline())]
+        except psutil.NoSuchProcess:
+            continue
+        if len(spawned) >= count:
+            return children
+        time.sleep(0.1)
+    raise AssertionError(f"no {count} pool workers within {timeout_s:.0f} s")
+
+
+def test_pool_workers_die_with_a_killed_parent() -> None:
+    proc = subprocess.Popen([sys.executable, "-c", POOL], env=_env(), cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "started"
+        children = _workers(proc, 2, 60)
+        assert _kill_and_wait(proc, children) == []  # the workers and multiprocessing's resource tracker
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+@needs_hand_model
+@pytest.mark.slow
+def test_analyze_killed_in_keypoints2d_leaves_no_process_and_reruns_as_a_clean_run(station_session: Path, analysed_session, tmp_path: Path) -> None:
+    session = tmp_path / "s"
+    shutil.copytree(station_session, session)
+    cmd = [sys.executable, "-m", "asmcheck", "analyze", str(session), "--set", DETECTION]
+    proc = subprocess.Popen(cmd, env=_env(), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        children = _workers(proc, 2, 300)  # keypoints2d runs its views in two or more spawned workers
+        assert (session / "analysis" / "mediapipe.log").exists() or len(children) >= 2
+        assert _kill_and_wait(proc, children) == []
+    finally:
+        proc.kill()
+        proc.wait()
+    rerun = subprocess.run(cmd, env=_env(), cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+    with np.load(session / "analysis" / "keypoints2d.npz") as got, np.load(analysed_session.path / "analysis" / "keypoints2d.npz") as clean:
+        for key in ("px", "score", "present", "dropped", "time_ns"):
+            np.testing.assert_array_equal(got[key], clean[key], err_msg=key)
+    with np.load(session / "analysis" / "keypoints3d.npz") as got, np.load(analysed_session.path / "analysis" / "keypoints3d.npz") as clean:
+        assert sorted(got.files) == sorted(clean.files)
+        for key in got.files:
+            if got[key].dtype.kind in "fiub":
+                np.testing.assert_array_equal(got[key], clean[key], err_msg=key)

@@ -81,9 +81,23 @@ def main() -> None:
             raise
         typer.echo(f"asmcheck: error: {exc.filename}: {exc.strerror or exc}", err=True)
         sys.exit(AsmcheckError.exit_code)
+    except SystemExit as exc:
+        if exc.code == 130 and _from_interrupt(exc):  # typer turns an interrupt in a command into a silent exit 130
+            typer.echo("asmcheck: interrupted", err=True)
+        raise
     except KeyboardInterrupt:
         typer.echo("asmcheck: interrupted", err=True)
         sys.exit(130)
+
+
+def _from_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is among the exceptions that led to ``exc``."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
 
 
 if __name__ == "__main__":

@@ -295,7 +295,7 @@ def test_serve_stops_the_server_on_sigterm_and_sighup(analysed_session, tmp_path
     proc.send_signal(signum)
     proc.wait(timeout=15)
     err = errors.read_text()
-    assert err.strip().splitlines()[-1] == "asmcheck: interrupted" and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == "asmcheck: interrupted" and "Traceback" not in err, (proc.returncode, err)
     _, alive = psutil.wait_procs(children, timeout=5)
     assert alive == []
     for port in (grpc_port, web_port):

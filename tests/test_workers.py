@@ -12,7 +12,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import psutil
+import pyarrow.parquet as pq
 import pytest
 from conftest import DETECTION, REPO, needs_hand_model
 
@@ -89,8 +91,6 @@ def test_analyze_killed_in_keypoints2d_leaves_no_process_and_reruns_as_a_clean_r
     with np.load(session / "analysis" / "keypoints2d.npz") as got, np.load(analysed_session.path / "analysis" / "keypoints2d.npz") as clean:
         for key in ("px", "score", "present", "dropped", "time_ns"):
             np.testing.assert_array_equal(got[key], clean[key], err_msg=key)
-    with np.load(session / "analysis" / "keypoints3d.npz") as got, np.load(analysed_session.path / "analysis" / "keypoints3d.npz") as clean:
-        assert sorted(got.files) == sorted(clean.files)
-        for key in got.files:
-            if got[key].dtype.kind in "fiub":
-                np.testing.assert_array_equal(got[key], clean[key], err_msg=key)
+    for name in ("keypoints3d_raw.parquet", "keypoints3d.parquet"):
+        got, clean = (pq.read_table(root / "analysis" / name).to_pandas() for root in (session, analysed_session.path))
+        pd.testing.assert_frame_equal(got, clean, check_exact=True)  # NaN equals NaN here

@@ -4,7 +4,8 @@ Each command group is a module of :mod:`asmcheck.commands`, registered here. Hea
 ultralytics, mediapipe, rerun) happen inside the commands that need them, so ``asmcheck --help``
 and the recorder stay light. Errors derived from :class:`recorder.errors.AsmcheckError` become one
 line on stderr and exit code 2 in :func:`main`, and only there (also when raised in a worker process:
-they pickle); ``--debug`` shows the traceback instead.
+they pickle), as does an ``OSError`` about a file (e.g. an output folder that is read-only: the line
+names the file); ``--debug`` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -67,8 +68,8 @@ app.command("export")(export_keypoints)
 
 
 def main() -> None:
-    """Console-script entry point: runs the app and turns AsmcheckError into one line on stderr and its exit code (2);
-    Ctrl-C says "interrupted" and exits 130."""
+    """Console-script entry point: runs the app and turns AsmcheckError, or an OSError naming a file, into one line
+    on stderr and exit code 2; Ctrl-C says "interrupted" and exits 130."""
     try:
         app()
     except AsmcheckError as exc:
@@ -76,10 +77,28 @@ def main() -> None:
             raise
         typer.echo(f"asmcheck: error: {exc.message}", err=True)
         sys.exit(exc.exit_code)
+    except OSError as exc:
+        if _state["debug"] or exc.filename is None:
+            raise
+        typer.echo(f"asmcheck: error: {exc.filename}: {exc.strerror or exc}", err=True)
+        sys.exit(AsmcheckError.exit_code)
     except SystemExit as exc:
-        if isinstance(getattr(exc.__context__, "__cause__", None), KeyboardInterrupt):  # typer turns Ctrl-C into exit code 130
+        if exc.code == 130 and _from_interrupt(exc):  # typer turns an interrupt in a command into a silent exit 130
             typer.echo("asmcheck: interrupted", err=True)
         raise
+    except KeyboardInterrupt:
+        typer.echo("asmcheck: interrupted", err=True)
+        sys.exit(130)
+
+
+def _from_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is among the exceptions that led to ``exc``."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
 
 
 if __name__ == "__main__":

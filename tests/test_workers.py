@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import psutil
 import pyarrow.parquet as pq
 import pytest
@@ -72,25 +71,51 @@ def test_pool_workers_die_with_a_killed_parent() -> None:
         proc.wait()
 
 
+def _step_started(session: Path, after: str, timeout_s: float) -> None:
+    """Wait until the step ``after`` has finished (its manifest is written): the next step is running."""
+    manifest = session / "analysis" / ".steps" / f"{after}.json"
+    deadline = time.monotonic() + timeout_s
+    while not manifest.exists():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{manifest} not written within {timeout_s:.0f} s")
+        time.sleep(0.05)
+
+
+def _assert_same_outputs(session: Path, clean: Path) -> None:
+    """The keypoint outputs of ``session`` equal those of the clean run, value for value (NaN equals NaN)."""
+    with np.load(session / "analysis" / "keypoints2d.npz") as got, np.load(clean / "analysis" / "keypoints2d.npz") as want:
+        for key in ("px", "score", "present", "dropped", "time_ns"):
+            np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    for name in ("keypoints3d_raw.parquet", "keypoints3d.parquet"):
+        got, want = (pq.read_table(root / "analysis" / name) for root in (session, clean))
+        assert got.column_names == want.column_names, name
+        for column in want.column_names:
+            np.testing.assert_array_equal(got[column].to_numpy(), want[column].to_numpy(), err_msg=f"{name}: {column}")
+    assert not list((session / "analysis").rglob("*.incomplete")) and not list((session / "analysis").rglob("*.tmp"))  # nothing half-written left
+
+
 @needs_hand_model
 @pytest.mark.slow
-def test_analyze_killed_in_keypoints2d_leaves_no_process_and_reruns_as_a_clean_run(station_session: Path, analysed_session, tmp_path: Path) -> None:
+@pytest.mark.parametrize("step", ["keypoints2d", "keypoints3d", "review"])
+def test_analyze_killed_in_a_long_step_leaves_no_process_and_reruns_as_a_clean_run(station_session: Path, analysed_session, tmp_path: Path, step: str) -> None:
+    """SIGKILL (as the OOM killer sends) during keypoints2d (views in spawned workers), the fusion or the
+    review recording: nothing is left running 5 s later, and a rerun gives the clean run's outputs."""
     session = tmp_path / "s"
     shutil.copytree(station_session, session)
     cmd = [sys.executable, "-m", "asmcheck", "analyze", str(session), "--set", DETECTION]
     proc = subprocess.Popen(cmd, env=_env(), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        children = _workers(proc, 2, 300)  # keypoints2d runs its views in two or more spawned workers
-        assert (session / "analysis" / "mediapipe.log").exists() or len(children) >= 2
+        if step == "keypoints2d":
+            _workers(proc, 2, 300)  # keypoints2d runs its views in two or more spawned workers
+        else:
+            _step_started(session, {"keypoints3d": "depth", "review": "smooth"}[step], 300)
+        children = psutil.Process(proc.pid).children(recursive=True)
         assert _kill_and_wait(proc, children) == []
     finally:
         proc.kill()
         proc.wait()
+    assert not (session / "analysis" / "review.rrd").exists() or step != "review"  # killed before the review was in place
     rerun = subprocess.run(cmd, env=_env(), cwd=REPO, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
-    with np.load(session / "analysis" / "keypoints2d.npz") as got, np.load(analysed_session.path / "analysis" / "keypoints2d.npz") as clean:
-        for key in ("px", "score", "present", "dropped", "time_ns"):
-            np.testing.assert_array_equal(got[key], clean[key], err_msg=key)
-    for name in ("keypoints3d_raw.parquet", "keypoints3d.parquet"):
-        got, clean = (pq.read_table(root / "analysis" / name).to_pandas() for root in (session, analysed_session.path))
-        pd.testing.assert_frame_equal(got, clean, check_exact=True)  # NaN equals NaN here
+    _assert_same_outputs(session, analysed_session.path)
+    assert (session / "analysis" / "review.rrd").is_file()

@@ -28,6 +28,9 @@ def test_model_threshold_prefers_the_calibration(tmp_path: Path) -> None:
     (tmp_path / "calibration.json").write_text(json.dumps({"threshold": 0.02}))
     assert model_threshold(tmp_path) == 0.02
     (tmp_path / "calibration.json").write_text("{")
+    with pytest.raises(AsmcheckError, match=r"calibration\.json: not valid JSON \(line 1, column 2"):
+        model_threshold(tmp_path)
+    (tmp_path / "calibration.json").write_text(json.dumps({"threshold": "high"}))
     with pytest.raises(AsmcheckError, match=r"calibration\.json: no readable threshold"):
         model_threshold(tmp_path)
     assert model_threshold(SIMILARITY_MODEL) == json.loads((SIMILARITY_MODEL / "calibration.json").read_text())["threshold"]

@@ -255,7 +255,7 @@ def test_scores_and_verdict_are_logged(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("stream", "how"), [("left", "random"), ("left", "truncated"), ("kinect_depth", "random"), ("kinect_depth", "truncated")])
+@pytest.mark.parametrize(("stream", "how"), [("left", "truncated"), ("kinect_depth", "random")])  # the other two: tests/test_bad_input.py
 def test_review_save_goes_past_a_damaged_segment(session_dir: Path, tmp_path: Path, stream: str, how: str) -> None:
     path = damage_segment(session_dir, stream, how)
     out = tmp_path / "out.rrd"

@@ -196,6 +196,7 @@ def test_session_in_calibration_mode(calibration_boards: Path, tmp_path: Path) -
         assert np.linalg.norm(cam.t - rig[cam.name].t) < 0.01
 
 
+@pytest.mark.slow
 def test_calibrate_checks_its_output_first_and_writes_to_the_working_directory(tmp_path: Path) -> None:
     """--out is tried before any image is read; without --out the rig goes to <DIR name>.json in the working directory."""
 

@@ -96,6 +96,7 @@ def test_bad_rig_file(tmp_path: Path) -> None:
     assert_one_line_error(run_cli("info", "--rig", str(rig)), str(rig), "cameras[1].K: expected shape (3, 3)")
 
 
+@pytest.mark.slow
 def test_debug_shows_traceback(tmp_path: Path) -> None:
     result = run_cli("--debug", "analyze", str(tmp_path / "nowhere"))
     assert result.returncode != 0 and "Traceback" in result.stderr and "SessionError" in result.stderr

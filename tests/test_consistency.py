@@ -49,12 +49,14 @@ def session(tmp_path: Path) -> Path:
     return write_session(tmp_path / "s", n_frames=4)
 
 
+@pytest.mark.slow
 def test_analyze_refuses_a_stream_without_camera(session: Path) -> None:
     _edit_calibration(session, lambda d: d.update(cameras=[c for c in d["cameras"] if c["name"] != "right"]))
     _refused(_asmcheck("analyze", session), "session.json", "stream 'right' has no camera in calibration.json")
     assert not (session / "analysis").exists()
 
 
+@pytest.mark.slow
 def test_analyze_refuses_a_camera_without_stream(session: Path) -> None:
     def add(data: dict) -> None:
         extra = dict(data["cameras"][1], name="top")
@@ -65,6 +67,7 @@ def test_analyze_refuses_a_camera_without_stream(session: Path) -> None:
     assert not (session / "analysis").exists()
 
 
+@pytest.mark.slow
 def test_analyze_refuses_intrinsics_for_another_image_size(session: Path) -> None:
     def resize(data: dict) -> None:
         data["cameras"][0]["image_size"] = [1920, 1080]

@@ -60,6 +60,7 @@ def write_payload(path: Path, marker: Path) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_a_pickle_payload_given_as_weights_does_not_run(tiny_sessions: list[Path], tmp_path: Path) -> None:
     marker = tmp_path / "marker"
     evil = write_payload(tmp_path / "evil.pt", marker)
@@ -199,6 +200,7 @@ def fpha(tmp_path: Path) -> str:
     return f"fpha:{tmp_path / 'fpha'}"
 
 
+@pytest.mark.slow
 def test_a_pickle_in_place_of_the_similarity_weights_is_one_line(tmp_path: Path, fpha: str) -> None:
     folder = similarity_folder(tmp_path)
     marker = tmp_path / "marker"
@@ -207,6 +209,7 @@ def test_a_pickle_in_place_of_the_similarity_weights_is_one_line(tmp_path: Path,
     assert not marker.exists()
 
 
+@pytest.mark.slow
 def test_truncated_similarity_weights_are_one_line(tmp_path: Path, fpha: str) -> None:
     folder = similarity_folder(tmp_path)
     weights = folder / "model.safetensors"
@@ -214,6 +217,7 @@ def test_truncated_similarity_weights_are_one_line(tmp_path: Path, fpha: str) ->
     one_line_error(asmcheck("eval", "similarity", "--model", folder, "--data", fpha), f"{weights}: not a safetensors file", "a truncated file")
 
 
+@pytest.mark.slow
 def test_a_wrong_d_model_is_one_line(tmp_path: Path, fpha: str) -> None:
     folder = similarity_folder(tmp_path)
     meta = json.loads((folder / "model.json").read_text())

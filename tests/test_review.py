@@ -272,6 +272,7 @@ def _asmcheck(*args: str | Path, **popen) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "asmcheck", *map(str, args)], env=env, cwd=REPO, **popen)
 
 
+@pytest.mark.slow
 def test_serve_on_an_address_of_no_interface_is_one_line(session_dir: Path) -> None:
     """Binding is tried locally first: an address this computer lacks fails before anything is sent or written."""
     r = _asmcheck("review", session_dir, "--serve", "--bind", "10.255.255.1", stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -23,6 +23,7 @@ from typing import Any, Literal
 import tomli_w
 
 from recorder.errors import ConfigError
+from recorder.file_reading import read_text
 from recorder.renamed_settings import upgrade_renamed, upgrade_renamed_override
 
 if sys.version_info >= (3, 11):
@@ -417,17 +418,9 @@ def _validated(data: Mapping[str, Any], overrides: Sequence[str], path: Path) ->
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file, raising :class:`ConfigError` that names the file on any problem."""
     path = Path(path)
+    text = read_text(path, ConfigError, "procedure file not found")
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(path, "procedure file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(path, "a folder, expected a procedure file") from None
-    except OSError as exc:
-        raise ConfigError(path, f"cannot read: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(path, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})") from None
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, f"not valid TOML: {exc}") from None
 

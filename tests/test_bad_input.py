@@ -202,7 +202,7 @@ FAULTS: dict[str, Fault] = {
     # procedure files
     "procedure-not-utf8": Fault(procedure_file(lambda text: text.encode() + b"\n# \xff\n"), "not UTF-8 text"),
     "procedure-truncated": Fault(procedure_file(lambda text: text[: len(text) // 3] + "\n[[stages"), "not valid TOML"),
-    "procedure-folder": Fault(procedure_file(lambda text: None), "a folder, expected a procedure file"),
+    "procedure-folder": Fault(procedure_file(lambda text: None), "a folder, expected a file"),
     "procedure-missing": Fault(lambda f: (["info", "--procedure", f / "none.toml"], f / "none.toml"), "not found"),
     "procedure-unknown-key": Fault(procedure_file(lambda text: text.replace("depth_weight = 0.2", "depth_wieght = 0.2")), "unknown key"),
     "procedure-wrong-type": Fault(procedure_file(lambda text: text.replace("depth_weight = 0.2", 'depth_weight = "heavy"')), "depth_weight"),

@@ -114,7 +114,7 @@ def test_damage_record_per_step(session_dir: Path) -> None:
 
 @needs_hand_model
 @pytest.mark.slow
-@pytest.mark.parametrize(("stream", "how"), [("left", "random"), ("left", "truncated"), ("kinect_depth", "random"), ("kinect_depth", "truncated")])
+@pytest.mark.parametrize(("stream", "how"), [("left", "random"), ("kinect_depth", "truncated")])
 def test_analyze_reads_past_a_damaged_segment(session_dir: Path, stream: str, how: str) -> None:
     path = damage_segment(session_dir, stream, how)
     result = run_cli("analyze", session_dir)

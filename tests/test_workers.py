@@ -96,11 +96,11 @@ def _assert_same_outputs(session: Path, clean: Path) -> None:
 
 @needs_hand_model
 @pytest.mark.slow
-@pytest.mark.parametrize("step", ["keypoints2d", "depth", "keypoints3d", "review"])
+@pytest.mark.parametrize("step", ["keypoints2d", "review"])
 def test_analyze_killed_in_a_long_step_leaves_no_process_and_reruns_as_a_clean_run(station_session: Path, analysed_session, tmp_path: Path, step: str) -> None:
-    """SIGKILL (as the OOM killer sends) during keypoints2d (views in spawned workers), the depth lookup,
-    the fusion or the review recording: nothing is left running 5 s later, and a rerun gives the clean
-    run's outputs. (The stages, actions, score and verdict steps run in the same process as these.)"""
+    """SIGKILL (as the OOM killer sends) during keypoints2d (views in spawned workers) or the review
+    recording: nothing is left running 5 s later, and a rerun gives the clean run's outputs. (Every
+    other step runs in the analyze process itself, as the review does.)"""
     session = tmp_path / "s"
     shutil.copytree(station_session, session)
     cmd = [sys.executable, "-m", "asmcheck", "analyze", str(session), "--set", DETECTION]
@@ -109,7 +109,7 @@ def test_analyze_killed_in_a_long_step_leaves_no_process_and_reruns_as_a_clean_r
         if step == "keypoints2d":
             _workers(proc, 2, 300)  # keypoints2d runs its views in two or more spawned workers
         else:
-            _step_started(session, {"depth": "keypoints2d", "keypoints3d": "depth", "review": "smooth"}[step], 300)
+            _step_started(session, "smooth", 300)  # the review runs after the last step with outputs
         children = psutil.Process(proc.pid).children(recursive=True)
         assert _kill_and_wait(proc, children) == []
     finally:

@@ -7,7 +7,8 @@ The board is found once in every frame of the four videos; each frame count then
 frames as ``asmcheck calibrate --frames N`` does and runs the intrinsics and the extrinsics (the
 pairwise initialisation and the joint bundle adjustment). One line per frame count: the largest
 focal-length difference and the six baselines' differences against ``camera_array.toml``, in percent,
-and each camera's joint reprojection RMS (px) with its number of synchronised captures.
+each camera's joint reprojection RMS (px) with its number of synchronised captures, and the
+standard deviation of each camera's single-camera focal length (``cv2.calibrateCameraExtended``), % of f.
 
 ``--max-speed PX`` leaves out of the extrinsics every frame set where the board moves faster than
 PX pixels per video frame in one of its views (the median corner displacement to the nearest
@@ -234,7 +235,8 @@ def main() -> None:
         base = [100 * (np.linalg.norm(centre[a] - centre[b]) / np.linalg.norm(ref[a].center_world - ref[b].center_world) - 1) for a, b in combinations(intr, 2)]
         rms = " ".join(f"{c} {joint[c]:.2f} px/{ext.captures_used[c]}" for c in intr)
         pairs = " ".join(f"{a[-1]}-{b[-1]} {v:+.2f}%" for (a, b), v in zip(combinations(intr, 2), base))
-        print(f"{n} frames: focal {focal:.2f}%, baselines {max(map(abs, base)):.2f}% ({pairs}); joint {rms}", flush=True)
+        sigma = " ".join(f"{c[-1]} {100 * std[c][1] / intr[c].K[1, 1]:.1f}%" for c in intr)
+        print(f"{n} frames: focal {focal:.2f}%, baselines {max(map(abs, base)):.2f}% ({pairs}); joint {rms}; single-camera f sigma {sigma}", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Calibrate caliscope's ChArUco videos at several frame counts and compare each rig with caliscope's own.
 
     python tools/calib_sweep.py [--frames 40,45,50,57] [--loss soft_l1] [--max-speed PX] [--reference-intrinsics]
-        [--fix-principal-point] [--refine-intrinsics free|prior [--prior-scale S]] [--timing recorded|free [--tau-sigma F]]
+        [--fix-principal-point] [--refine-intrinsics free|prior [--prior-scale S]] [--timing recorded|camera|free [--tau-sigma F]]
 
 The board is found once in every frame of the four videos; each frame count then samples its
 frames as ``asmcheck calibrate --frames N`` does and runs the intrinsics and the extrinsics (the
@@ -19,15 +19,16 @@ Variants of the product's steps, measured and not adopted (docs/experiments.md):
 
 - ``--fix-principal-point``: each camera's intrinsics fitted again from the same views with the
   principal point fixed at the image centre (``CALIB_FIX_PRINCIPAL_POINT``).
-- ``--refine-intrinsics free|prior`` and ``--timing recorded|free``: after the product's joint
+- ``--refine-intrinsics free|prior`` and ``--timing recorded|camera|free``: after the product's joint
   adjustment, a second adjustment (hand-written here: the radial model's projection in numpy)
   that also refines each camera's f, cx, cy, k1, k2 (``prior``: regularised towards the
   single-camera values, residual ``S x (p - p0) / sigma`` with sigma from
   ``cv2.calibrateCameraExtended``'s ``stdDeviationsIntrinsics``) and/or moves each view's board
   pose along the board's motion (the central difference of the neighbouring captures' board poses)
   by the view's time offset in frames: ``recorded`` from caliscope's ``timestamps.csv`` (the
-  camera's frame_time minus the frame set's mean), ``free`` one offset per view with a Gaussian
-  prior of ``--tau-sigma`` frames.
+  camera's frame_time minus the frame set's mean), ``camera`` one free offset per camera (cam_0's
+  is 0: a latency of each webcam), ``free`` one offset per view with a Gaussian prior of
+  ``--tau-sigma`` frames.
 """
 
 from __future__ import annotations
@@ -126,7 +127,8 @@ def adjust_again(
     nc, nb, no = len(names), len(captures), len(obs)
     p_board, p_intr = 6 * nc, 6 * nc + 6 * nb
     p_tau = p_intr + (5 * nc if args.refine_intrinsics else 0)
-    x0 = np.zeros(p_tau + (no if args.timing == "free" else 0))
+    ntau = {"free": no, "camera": nc - 1}.get(args.timing, 0)
+    x0 = np.zeros(p_tau + ntau)
     for i, c in enumerate(names):
         x0[6 * i : 6 * i + 6] = np.r_[cv2.Rodrigues(ext.R[c])[0].ravel(), ext.t[c]]
     for bi, k in enumerate(captures):
@@ -135,6 +137,7 @@ def adjust_again(
     x0[p_intr:p_tau] = i0.ravel()[: p_tau - p_intr]
     sigma = np.array([std[c][[1, 2, 3, 4, 5]] for c in names])  # fy cx cy k1 k2 (fx follows fy at a fixed aspect ratio)
     fixed = np.array([[*np.r_[r.dist, np.zeros(5)][2:5], r.K[1, 1] / r.K[0, 0]] for r in intr.values()])
+    obs_cam = np.array([o[0] for o in obs])
     cam_i = np.concatenate([[o[0]] * len(o[2]) for o in obs])
     board_i = np.concatenate([[o[1]] * len(o[2]) for o in obs])
     obs_i = np.concatenate([[j] * len(o[2]) for j, o in enumerate(obs)])
@@ -155,7 +158,7 @@ def adjust_again(
         cams[0] = 0.0  # cam_0, the world camera
         boards = x[p_board:p_intr].reshape(nb, 6)
         ip = x[p_intr:p_tau].reshape(nc, 5) if args.refine_intrinsics else i0
-        tau = x[p_tau:] if args.timing == "free" else recorded
+        tau = {"free": x[p_tau:], "camera": np.r_[0.0, x[p_tau:]][obs_cam]}.get(args.timing, recorded)
         velocity = (boards[nxt] - boards[prev]) / np.maximum(frame[nxt] - frame[prev], 1)[:, None]
         pose = boards[board_i] + tau[obs_i, None] * velocity[board_i]
         world = Rotation.from_rotvec(pose[:, :3]).apply(X) + pose[:, 3:]
@@ -178,8 +181,10 @@ def adjust_again(
             sparsity[rows, p_intr + 5 * ci : p_intr + 5 * ci + 5] = 1
         if args.timing == "free":
             sparsity[rows, p_tau + j] = 1
+        if args.timing == "camera" and ci > 0:
+            sparsity[rows, p_tau + ci - 1] = 1
         row += 2 * len(ids)
-    for col in list(range(p_intr, p_tau) if args.refine_intrinsics == "prior" else []) + list(range(p_tau, x0.size)):
+    for col in list(range(p_intr, p_tau) if args.refine_intrinsics == "prior" else []) + list(range(p_tau, x0.size) if args.timing == "free" else []):
         sparsity[row, col] = 1
         row += 1
     fit = least_squares(residuals, x0, jac_sparsity=sparsity, loss=args.loss, f_scale=1.0, x_scale="jac", method="trf", max_nfev=300)
@@ -205,7 +210,7 @@ def main() -> None:
     ap.add_argument("--fix-principal-point", action="store_true")
     ap.add_argument("--refine-intrinsics", choices=["free", "prior"])
     ap.add_argument("--prior-scale", type=float, default=1.0)
-    ap.add_argument("--timing", choices=["recorded", "free"])
+    ap.add_argument("--timing", choices=["recorded", "camera", "free"])
     ap.add_argument("--tau-sigma", type=float, default=0.1)
     args = ap.parse_args()
     ref = rig_from_caliscope(DATA / "camera_array.toml")

@@ -2,6 +2,7 @@
 
     python tools/calib_sweep.py [--frames 40,45,50,57] [--loss soft_l1] [--max-speed PX] [--reference-intrinsics]
         [--fix-principal-point] [--refine-intrinsics free|prior [--prior-scale S]] [--timing recorded|camera|free [--tau-sigma F]]
+        [--shift CAMERA:K]
 
 The board is found once in every frame of the four videos; each frame count then samples its
 frames as ``asmcheck calibrate --frames N`` does and runs the intrinsics and the extrinsics (the
@@ -14,6 +15,8 @@ standard deviation of each camera's single-camera focal length (``cv2.calibrateC
 PX pixels per video frame in one of its views (the median corner displacement to the nearest
 sampled frame, divided by the frame gap): the cameras' frames were taken up to 13 ms apart.
 ``--reference-intrinsics`` replaces the intrinsics by caliscope's, to measure the extrinsics alone.
+``--shift CAMERA:K`` pairs CAMERA's video frame ``k + K`` with the other videos' frame ``k`` (the
+frame counts then sample ``k``).
 
 Variants of the product's steps, measured and not adopted (docs/experiments.md):
 
@@ -212,14 +215,19 @@ def main() -> None:
     ap.add_argument("--prior-scale", type=float, default=1.0)
     ap.add_argument("--timing", choices=["recorded", "camera", "free"])
     ap.add_argument("--tau-sigma", type=float, default=0.1)
+    ap.add_argument("--shift", action="append", default=[], metavar="CAMERA:K")
     args = ap.parse_args()
+    shift = {cam: int(k) for cam, k in (v.split(":") for v in args.shift)}
     ref = rig_from_caliscope(DATA / "camera_array.toml")
     found = find_videos(DATA / "calibration" / "extrinsic", 10**6)
     every, sizes = detect_all(found.views, SETTINGS, found.total)
     frames = max(d.frame for views in every.values() for d in views) + 1
     for n in (int(v) for v in args.frames.split(",")):
         wanted = set(np.unique(np.linspace(0, frames - 1, min(n, frames)).round().astype(int)).tolist())
-        dets = {c: [copy.copy(d) for d in views if d.frame in wanted] for c, views in every.items()}
+        dets = {c: [copy.copy(d) for d in views if d.frame - shift.get(c, 0) in wanted] for c, views in every.items()}
+        for cam, k in shift.items():
+            for d in dets[cam]:
+                d.capture = str(d.frame - k)
         speed = board_speed(dets)
         intr, std = {}, {}
         for cam, views in dets.items():

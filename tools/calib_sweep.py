@@ -23,7 +23,7 @@ Variants of the product's steps, measured and not adopted (docs/experiments.md):
 - ``--fix-principal-point``: each camera's intrinsics fitted again from the same views with the
   principal point fixed at the image centre (``CALIB_FIX_PRINCIPAL_POINT``).
 - ``--refine-intrinsics free|prior`` and ``--timing recorded|camera|free``: after the product's joint
-  adjustment, a second adjustment (hand-written here: the radial model's projection in numpy)
+  adjustment, a second adjustment (hand-written in this tool: the radial model's projection in numpy)
   that also refines each camera's f, cx, cy, k1, k2 (``prior``: regularised towards the
   single-camera values, residual ``S x (p - p0) / sigma`` with sigma from
   ``cv2.calibrateCameraExtended``'s ``stdDeviationsIntrinsics``) and/or moves each view's board

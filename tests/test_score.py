@@ -30,24 +30,27 @@ def test_score_actions_with_a_trained_model(tmp_path: Path) -> None:
             return score_pairs(result.network, motions, pairs, result.config.normalisation)
 
     a0, a1, a2 = (motion(0, 40, rng).joints, motion(1, 40, rng).joints, motion(0, 40, rng).joints)
-    X = np.concatenate([a0, a1, a2])
+    X = np.concatenate([a0, a1, a2, motion(0, 40, rng).joints])
+    X[0:40:2, 18:] = np.nan  # action 1: every other frame set without three fingertip joints (gated depth): still the hand
     X[85:120] = np.nan  # action 3: the hand fused in 5 of 40 frame sets
-    acts = {"actions": [{"action": i + 1, "name": f"a{i + 1}", "start_set": 40 * i, "end_set": 40 * i + 39} for i in range(3)]}
-    reps = tuple(Repetition(tmp_path / f"t{i}", {}, {a: motion(0, int(rng.integers(30, 40)), rng).joints for a in (1, 2, 3)}) for i in range(3))
+    X[120:160, 4] = np.nan  # action 4: the thumb tip fused in none
+    acts = {"actions": [{"action": i + 1, "name": f"a{i + 1}", "start_set": 40 * i, "end_set": 40 * i + 39} for i in range(4)]}
+    reps = tuple(Repetition(tmp_path / f"t{i}", {}, {a: motion(0, int(rng.integers(30, 40)), rng).joints for a in (1, 2, 3, 4)}) for i in range(3))
     template = Template(tmp_path, reps)
     # a model this small separates well but sits near 0.5: its own validation threshold as the one threshold of every action
-    thresholds = {a: ActionThreshold(result.threshold, "setting") for a in (1, 2, 3)}
+    thresholds = {a: ActionThreshold(result.threshold, "setting") for a in (1, 2, 3, 4)}
     rows = score_actions(PROC, acts, X, template, Loaded(), thresholds)
-    assert [r["action"] for r in rows] == [1, 2, 3]
-    assert rows[0]["passed"] and rows[0]["similarity"] >= result.threshold and rows[0]["reason"] == ""
+    assert [r["action"] for r in rows] == [1, 2, 3, 4]
+    assert rows[0]["hand_share"] == 1.0 and rows[0]["passed"] and rows[0]["similarity"] >= result.threshold and rows[0]["reason"] == ""
     assert len(rows[0]["per_repetition"]) == 3 and rows[0]["similarity"] == pytest.approx(np.median(rows[0]["per_repetition"]), abs=1e-4)
     assert not rows[1]["passed"] and rows[1]["similarity"] < rows[0]["similarity"] and rows[1]["scored"]
     assert rows[1]["reason"] == f"similarity {rows[1]['similarity']:.3g} to the template is below the threshold {result.threshold:.3g} (setting)"
     assert rows[2]["similarity"] is None and not rows[2]["passed"] and not rows[2]["scored"]
     assert rows[2]["reason"] == f"not scored: the hand was fused in 12% of the action's frame sets (needs {PROC.settings.score.min_hand_share:.0%})"
+    assert not rows[3]["scored"] and rows[3]["reason"] == "not scored: joint 4 of the hand was fused in none of the action's frame sets"
     # thresholds from the three repetitions alone: each action's leave-one-out similarities, a bound below them
     record = template_thresholds(template, Loaded(), PROC.settings.score, {"folder": "m", "fingerprint": "f", "floor": 0.0})
-    assert record["repetitions"] == 3 and sorted(record["actions"]) == ["1", "2", "3"]
+    assert record["repetitions"] == 3 and sorted(record["actions"]) == ["1", "2", "3", "4"]
     for t in record["actions"].values():
         assert len(t["loo"]) == 3 and t["source"] == "leave-one-out" and 0.0 < t["threshold"] < min(t["loo"])
 

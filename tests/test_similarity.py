@@ -196,3 +196,19 @@ def test_leave_one_subject_out_holds_out_each_subject() -> None:
     assert rows["Siamese Transformer, worst held-out subject"]["accuracy"] == min(folds)
     lines = table_lines(result)
     assert lines[0] == f"accuracy: {np.mean(folds):.3f}" and any("DTW, mean over held-out subjects" in ln for ln in lines)
+
+
+def test_a_frame_with_most_joints_fused_has_the_hand() -> None:
+    """A hand placed by one view and the depth misses a few gated joints: the frame still counts, the
+    span keeps it, and a joint fused in no frame makes the motion unscorable."""
+    from analysis.similarity.motion_data import fused_count, fused_span, hand_frames, scorable, unfused_joints
+
+    X = np.random.default_rng(0).normal(size=(10, 21, 3))
+    X[:2] = np.nan  # no hand
+    X[2, 17:] = np.nan  # 17 of 21 joints: the hand
+    X[3, 16:] = np.nan  # 16 of 21: not
+    X[9, 0, 1] = np.nan  # one coordinate missing: the joint is not fused
+    assert hand_frames(X).tolist() == [False, False, True, False, True, True, True, True, True, True]
+    assert fused_count(X) == 7 and len(fused_span(X)) == 8 and scorable(X)
+    X[2:, 20] = np.nan  # the little fingertip never fused
+    assert fused_count(X) == 7 and unfused_joints(X).tolist() == [20] and not scorable(X)

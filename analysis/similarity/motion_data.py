@@ -206,17 +206,40 @@ def simulated_motions(
     return out
 
 
+#: a frame has the hand when at least this share of its 21 joints are fused (17 of 21): a hand seen by one
+#: view is placed with the Kinect's depth, which gates out the joints it cannot read (an occluded
+#: fingertip), and the model's normalisation interpolates such joints over time (:func:`analysis.similarity.features.fill_gaps`)
+HAND_JOINT_SHARE = 0.8
+
+
+def hand_frames(joints: np.ndarray) -> np.ndarray:
+    """``(T, 21, 3)`` joints -> ``(T,)`` bool: frames with at least :data:`HAND_JOINT_SHARE` of the joints fused."""
+    return np.mean(np.all(np.isfinite(joints), axis=2), axis=1) >= HAND_JOINT_SHARE
+
+
 def fused_span(joints: np.ndarray) -> np.ndarray:
-    """``(T, 21, 3)`` joints from the first to the last frame in which every joint was fused.
+    """``(T, 21, 3)`` joints from the first to the last frame with the hand (:func:`hand_frames`).
 
     Frames in between without a fused hand stay NaN, so that the motion keeps its timing (the
     model's normalisation interpolates them, :func:`analysis.similarity.features.fill_gaps`); leaving them
-    out would join the two sides of a gap as if no time had passed. Empty when no frame is fused.
+    out would join the two sides of a gap as if no time had passed. Empty when no frame has the hand.
     """
-    full = np.flatnonzero(np.all(np.isfinite(joints), axis=(1, 2)))
+    full = np.flatnonzero(hand_frames(joints))
     return joints[full[0] : full[-1] + 1] if len(full) else joints[:0]
 
 
 def fused_count(joints: np.ndarray) -> int:
-    """Frames of ``(T, 21, 3)`` joints in which every joint was fused."""
-    return int(np.all(np.isfinite(joints), axis=(1, 2)).sum())
+    """Frames of ``(T, 21, 3)`` joints with the hand (:func:`hand_frames`)."""
+    return int(hand_frames(joints).sum())
+
+
+def unfused_joints(joints: np.ndarray) -> np.ndarray:
+    """Indices of the joints of ``(T, 21, 3)`` fused in none of its frames with the hand: nothing to
+    interpolate them from, so a motion with any cannot be scored."""
+    seen = np.any(np.all(np.isfinite(joints[hand_frames(joints)]), axis=2), axis=0)
+    return np.flatnonzero(~seen)
+
+
+def scorable(joints: np.ndarray, min_frames: int = 2) -> bool:
+    """Whether ``(T, 21, 3)`` joints have at least ``min_frames`` frames with the hand and every joint in one of them."""
+    return fused_count(joints) >= min_frames and not len(unfused_joints(joints))

@@ -12,7 +12,7 @@ import logging
 from pathlib import Path
 
 from analysis.hands.keypoints3d import OUTPUT, read_keypoints3d
-from analysis.similarity.motion_data import Motion, fused_count, fused_span, load_fpha, simulated_motions
+from analysis.similarity.motion_data import Motion, fused_count, fused_span, load_fpha, scorable, simulated_motions, unfused_joints
 from analysis.verdict import actions as actions_step
 from recorder.errors import AsmcheckError
 from recorder.sim.truth import wrong_motion_actions
@@ -69,8 +69,9 @@ def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
         wrong = {str(a) for a in wrong_motion_actions(folder)}
         for m in session_actions(folder):
             joints = fused_span(m.joints)
-            if fused_count(joints) < min_frames:
-                logger.warning("%s: action %s has %d fused frames, skipped", folder, m.action, fused_count(joints))
+            if not scorable(joints, min_frames):
+                never = unfused_joints(joints).tolist()
+                logger.warning("%s: action %s has %d frames with the hand (joints never fused: %s), skipped", folder, m.action, fused_count(joints), never)
                 continue
             label = f"{m.action}-wrong-motion" if m.action in wrong else m.action
             out.append(Motion(joints, label, m.subject, m.source))

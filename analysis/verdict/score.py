@@ -9,8 +9,9 @@ when it reaches the action's threshold: ``settings.score.threshold`` where set (
 every action, e.g. from labelled sessions), else the action's threshold from the template's good
 repetitions (:mod:`analysis.verdict.thresholds`), stored with the template and recomputed here
 when the model or a setting changed since. An action whose hand was fused in fewer than
-``settings.score.min_hand_share`` of its frame sets is *not scored*: it cannot pass, and the report
-says why. Output ``analysis/scores.json``.
+``settings.score.min_hand_share`` of its frame sets (a frame set has the hand when most of its joints
+are fused: :func:`~analysis.similarity.motion_data.hand_frames`), or with a joint fused in none of them,
+is *not scored*: it cannot pass, and the report says why. Output ``analysis/scores.json``.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline.context import StepContext, read_output_json
-from analysis.similarity.motion_data import Motion, fused_count, fused_span
+from analysis.similarity.motion_data import Motion, fused_count, fused_span, scorable, unfused_joints
 from analysis.verdict import actions as actions_step
 from analysis.verdict.templates import Template, load_template, store_thresholds
 from analysis.verdict.thresholds import ActionThreshold, combine, from_record, matches, template_thresholds
@@ -42,7 +43,8 @@ OUTPUT = "scores.json"
 def action_motion(X: np.ndarray, start: int, end: int) -> tuple[np.ndarray, float]:
     """One action's hand: ``(F, 21, 3)`` metres from its first to its last frame set with a fused
     hand (frame sets between without one stay NaN: :func:`~analysis.similarity.motion_data.fused_span`), and the
-    share of the action's frame sets with a fused hand."""
+    share of the action's frame sets with a fused hand (:func:`~analysis.similarity.motion_data.hand_frames`:
+    most of its joints fused)."""
     seg = X[start : end + 1]
     return fused_span(seg), fused_count(seg) / len(seg) if len(seg) else 0.0
 
@@ -81,7 +83,7 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
         }
         joints, share = action_motion(X, act["start_set"], act["end_set"])
         row["hand_share"] = round(share, 3)
-        refs = [r for r in (fused_span(j) for j in template.action_joints(aid)) if fused_count(r) >= 2]
+        refs = [r for r in (fused_span(j) for j in template.action_joints(aid)) if scorable(r)]
         if not refs or th is None:
             row.update(
                 scored=False, similarity=None, per_repetition=[], passed=False, reason=f"not scored: the template has no usable hand data for action {aid}"
@@ -90,6 +92,11 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
             row.update(
                 scored=False, similarity=None, per_repetition=[], passed=False,
                 reason=f"not scored: the hand was fused in {share:.0%} of the action's frame sets (needs {settings.min_hand_share:.0%})",
+            )  # fmt: skip
+        elif len(unfused_joints(joints)):
+            row.update(
+                scored=False, similarity=None, per_repetition=[], passed=False,
+                reason=f"not scored: joint {', '.join(map(str, unfused_joints(joints)))} of the hand was fused in none of the action's frame sets",
             )  # fmt: skip
         else:
             first = len(motions)

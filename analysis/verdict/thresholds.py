@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.similarity.motion_data import Motion, fused_count, fused_span
+from analysis.similarity.motion_data import Motion, fused_span, scorable
 from analysis.verdict.templates import Template
 from recorder.config import ScoreSettings
 
@@ -102,7 +102,7 @@ def repetition_matrices(template: Template, model: Any) -> dict[int, np.ndarray]
     out = {}
     for action in sorted({a for r in template.repetitions for a in r.joints}):
         reps = [fused_span(j) for j in template.action_joints(action)]
-        reps = [j for j in reps if fused_count(j) >= 2]
+        reps = [j for j in reps if scorable(j)]
         k = len(reps)
         m = np.full((k, k), np.nan)
         if k >= 2:

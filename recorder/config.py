@@ -176,6 +176,7 @@ class ReviewSettings:
     width: int = _setting(
         960, "camera videos at the smallest JPEG reduced size (1/2, 1/4, 1/8) of each stream still at least this wide (px); 0: full size", min=0
     )
+    show_truth: bool = _setting(False, "show a session's truth (the true hand and stage) in the default blueprint; false: hidden, one click away")
 
 
 @dataclass(frozen=True)

@@ -163,7 +163,13 @@ def write_review(
     a = session.analysis_dir
     joints = kp3d_step.read_keypoints3d(a / kp3d_step.OUTPUT)["X"].reshape(-1, 3) if (a / kp3d_step.OUTPUT).exists() else None
     layout_ = blueprint(
-        cameras, [session.streams[n].spec.camera for n in depth_streams], procedure, template is not None, (a / verdict_step.OUTPUT).exists(), joints
+        cameras,
+        [session.streams[n].spec.camera for n in depth_streams],
+        procedure,
+        template is not None,
+        (a / verdict_step.OUTPUT).exists(),
+        joints,
+        settings.show_truth,
     )
     rec.save(out, default_blueprint=layout_)
     log_world(rec)

@@ -3,9 +3,9 @@
 ``verdict`` is one markdown document (static: it reads the same at any time): the verdict, its
 reasons with their times, structural ones (stage order, actions) first, and a table of the actions
 with their similarity and threshold. ``reasons`` holds each reason as a text log entry at its own
-frame set, so the reasons view lists them with their times and clicking one moves the time cursor
-there; ``stages/failures`` marks them on the stage plot. Rerun's markdown links (``recording://``)
-select entities and cannot move the time cursor, hence the log.
+frame set, so the reasons view lists them with their times and a click on one's time moves the time
+cursor there; ``stages/failures`` marks them on the stage plot. Rerun's markdown links
+(``recording://``) select entities and cannot move the time cursor, hence the log.
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ def verdict_markdown(report: dict, reasons: Sequence[dict], time_s: np.ndarray, 
     lines = [f"# Verdict: {verdict}", ""]
     if reasons:
         lines += [
-            f"**{len(reasons)} reason{'s' if len(reasons) != 1 else ''}**, structural first; the *reasons* view below lists them at their times.",
+            f"**{len(reasons)} reason{'s' if len(reasons) != 1 else ''}**, structural first; "
+            "a click on a time in the *reasons* view below moves the timeline there.",
             "",
             "| time | frame set | kind | reason |",
             "|---:|---:|---|---|",

@@ -69,6 +69,32 @@ def test_image_sequences_import_with_registered_depth(tmp_path: Path, cli) -> No
 
 
 @needs_dexycb
+def test_the_labels_become_the_sessions_truth_for_the_review(tmp_path: Path, cli) -> None:
+    """``tools/dex_ycb_to_asmcheck.py --session``: the labels as the world stream's truth rows, each at its
+    frame's host time, so that the review's truth layer finds one for every frame set."""
+    import importlib.util
+
+    from recorder.session import open_session
+    from recorder.sim.truth import truth_json, view_array
+    from review.truth_log import truth_rows
+
+    rig = _rig_json(tmp_path)
+    colour = [f"{DEXYCB / s}/color_00000[0-2].jpg" for s in CAMS]
+    assert cli("import", tmp_path / "s", "--images", colour[0], "--images", colour[1], "--calibration", rig, "--fps", "30").exit_code == 0
+    spec = importlib.util.spec_from_file_location("dex_ycb_to_asmcheck", Path(__file__).resolve().parents[1] / "tools" / "dex_ycb_to_asmcheck.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    truth = _labels(CAMS[0], range(3))[0]
+    tool.write_session_truth(tmp_path / "s", CAMS[0], truth)
+    assert truth_json(tmp_path / "s")["reference_stream"] == CAMS[0]
+    np.testing.assert_array_equal(view_array(tmp_path / "s", CAMS[0], "joints3d"), truth)
+    host = open_session(tmp_path / "s").timestamps(CAMS[0]).host_time_ns
+    assert truth_rows(view_array(tmp_path / "s", CAMS[0], "time_ns"), host).tolist() == [0, 1, 2]
+    with pytest.raises(SystemExit, match="has 3 frames, the labels 4"):
+        tool.write_session_truth(tmp_path / "s", CAMS[0], np.concatenate([truth, truth[:1]]))
+
+
+@needs_dexycb
 def test_bad_image_sources_are_refused_before_anything_is_written(tmp_path: Path, cli) -> None:
     rig = _rig_json(tmp_path)
     colour = f"{DEXYCB / CAMS[0]}/color_00000[0-2].jpg"

@@ -339,6 +339,14 @@ def test_the_review_reads_at_a_glance(analysed: Path, tmp_path: Path) -> None:
     hidden = _blueprint_entities(bp, "/world/cams/kinect_depth/visualizers")
     assert len(hidden) == 1
     assert bp.reader(index="blueprint", contents=hidden[0]).to_arrow_table().column(f"{hidden[0]}:EntityBehavior:visible").to_pylist() == [[False]]
+    # the reasons log on the first screen shows each reason's time and frame set: the cells a click moves the timeline by
+    (columns,) = _blueprint_entities(bp, "/TextLogColumns")
+    view = columns.removesuffix("/TextLogColumns")
+    view_table = bp.reader(index="blueprint", contents=view).to_arrow_table()
+    assert view_table.column(f"{view}:ViewBlueprint:space_origin").to_pylist() == [["reasons"]]
+    assert view_table.column(f"{view}:ViewBlueprint:class_identifier").to_pylist() == [["TextLog"]]
+    timelines = bp.reader(index="blueprint", contents=columns).to_arrow_table().column(f"{columns}:TextLogColumns:timeline_columns").to_pylist()
+    assert [(c["timeline"], c["visible"]) for c in timelines[0]] == [("time", True), ("frame", True)]
 
 
 @needs_hand_model

@@ -1,6 +1,6 @@
 """Screenshots of an analysed session's review in the Rerun web viewer, at three moments.
 
-    python tools/review_screenshots.py SESSION OUT_PREFIX [--load-s 90] [--template-tab] [--only NAME ...]
+    python tools/review_screenshots.py SESSION OUT_PREFIX [--load-s 90] [--template-tab] [--only NAME ...] [--at NAME=SET ...]
 
 Serves SESSION/analysis/review.rrd on 127.0.0.1 (``review.viewer.serve``), opens the web viewer in
 headless Chromium at 1800x1100 (the test suite's ``tests/web_screenshot.py``: Debian's ``chromium``,
@@ -10,7 +10,9 @@ frame set (the served viewer takes no time from its URL and no commands from
 action the first reason names, else of the first action), ``OUT_PREFIX-failure.png`` (the first
 reason's frame set; left out for a passing session) and ``OUT_PREFIX-end.png`` (the last frame
 set); with ``--template-tab`` also ``OUT_PREFIX-template.png``, the "template beside the session"
-tab during the action. The docs' review pictures were made this way.
+tab during the action. ``--at NAME=SET`` (repeatable) takes ``OUT_PREFIX-NAME.png`` at frame set SET
+instead of those moments, for a session without actions or a verdict (e.g. ``--at start=8 grasp=40
+end=71``). The docs' review pictures were made this way.
 """
 
 from __future__ import annotations
@@ -71,10 +73,16 @@ def main() -> int:
     ap.add_argument("--load-s", type=float, default=90.0, help="seconds the viewer gets to load the recording before the click")
     ap.add_argument("--template-tab", action="store_true")
     ap.add_argument("--only", nargs="+", help="take only these pictures (action, failure, end, template)")
+    ap.add_argument("--at", nargs="+", metavar="NAME=SET", help="take these pictures at these frame sets instead")
     a = ap.parse_args()
     shots = moments(a.session)
     last = shots["end"]
-    todo = [(name, frame, False) for name, frame in shots.items()] + ([("template", shots["action"], True)] if a.template_tab else [])
+    if a.at:
+        chosen = [m.partition("=") for m in a.at]
+        if any(not sep or not name or not frame.isdigit() or int(frame) > last for name, sep, frame in chosen):
+            ap.error(f"--at takes NAME=SET with SET a frame set from 0 to {last}: {' '.join(a.at)}")
+        shots = {name: int(frame) for name, _, frame in chosen}
+    todo = [(name, frame, False) for name, frame in shots.items()] + ([("template", shots.get("action", last // 2), True)] if a.template_tab else [])
     todo = [t for t in todo if a.only is None or t[0] in a.only]
     server = serve(a.session / "analysis" / "review.rrd")
     results = {}

@@ -6,7 +6,8 @@ Serves SESSION/analysis/review.rrd on 127.0.0.1 (``review.viewer.serve``), opens
 headless Chromium at 1800x1100 (the test suite's ``tests/web_screenshot.py``: Debian's ``chromium``,
 SwiftShader WebGL), lets the recording load, and moves the time cursor by clicking the time panel at the
 frame set (the served viewer takes no time from its URL and no commands from
-``rerun.experimental.ViewerClient``), then writes ``OUT_PREFIX-action.png`` (the middle of the
+``rerun.experimental.ViewerClient``) or, for the failure, the reason's frame set in the reasons log (what
+an engineer clicks), then writes ``OUT_PREFIX-action.png`` (the middle of the
 action the first reason names, else of the first action), ``OUT_PREFIX-failure.png`` (the first
 reason's frame set; left out for a passing session) and ``OUT_PREFIX-end.png`` (the last frame
 set); with ``--template-tab`` also ``OUT_PREFIX-template.png``, the "template beside the session"
@@ -55,10 +56,19 @@ def moments(session: Path) -> dict[str, int]:
     return out
 
 
+def reason_frames(session: Path) -> list[int]:
+    """The frame set of every reason of the verdict (none without a report)."""
+    path = session / "analysis" / "report.json"
+    report = read_json_object(path, AsmcheckError) if path.exists() else {}
+    return [int(f["set_index"]) for f in report.get("failures", []) if "set_index" in f]
+
+
 SIZE = (1800, 1100)  # page pixels
 STREAMS_Y, RULER_X0, RULER_X1 = 1020, 201, 1772  # the time panel at SIZE: the first stream's row, the first and the last frame set
 TEMPLATE_TAB = (175, 50)  # the "template beside the session" tab at SIZE
 HOLD_S = 4.0  # the time panel click holds the button this long: SwiftShader draws a frame every second or so
+REASONS_FRAME_X, REASONS_ROW0_Y, REASONS_ROW_H, REASON_ROWS = 80, 589, 20.6, 5  # the reasons log at SIZE: its frame column, first row, rows in view
+CLICK_S = 0.3  # a time button's click: a press held longer is no click to the viewer
 
 
 def ruler_x(frame: int, last: int) -> float:
@@ -84,16 +94,21 @@ def main() -> int:
         shots = {name: int(frame) for name, _, frame in chosen}
     todo = [(name, frame, False) for name, frame in shots.items()] + ([("template", shots.get("action", last // 2), True)] if a.template_tab else [])
     todo = [t for t in todo if a.only is None or t[0] in a.only]
+    reason_rows = sorted(reason_frames(a.session))  # the reasons log's rows, by frame set
     server = serve(a.session / "analysis" / "review.rrd")
     results = {}
     try:
         for name, frame, tab in todo:
+            row = reason_rows.index(frame) if name == "failure" and frame in reason_rows else REASON_ROWS  # the failure: its row in the reasons log
 
-            def move(cdp, frame=frame, tab=tab) -> None:
+            def move(cdp, frame=frame, tab=tab, row=row) -> None:
                 time.sleep(a.load_s)
                 if tab:
                     click(cdp, *TEMPLATE_TAB)  # quick: a tab held down is dragged
-                click(cdp, ruler_x(frame, last), STREAMS_Y, hold_s=HOLD_S)
+                if row < REASON_ROWS:
+                    click(cdp, REASONS_FRAME_X, REASONS_ROW0_Y + row * REASONS_ROW_H, hold_s=CLICK_S)
+                else:
+                    click(cdp, ruler_x(frame, last), STREAMS_Y, hold_s=HOLD_S)
 
             png = Path(f"{a.out_prefix}-{name}.png")
             results[name] = {"frame": frame, **screenshot(server.url, png, wait_s=200, settle_s=20, size=SIZE, on_ready=move), "png": str(png)}

@@ -11,8 +11,8 @@ an engineer clicks), then writes ``OUT_PREFIX-action.png`` (the middle of the
 action the first reason names, else of the first action), ``OUT_PREFIX-failure.png`` (the first
 reason's frame set; left out for a passing session) and ``OUT_PREFIX-end.png`` (the last frame
 set); with ``--template-tab`` also ``OUT_PREFIX-template.png``, the "template beside the session"
-tab during the action. ``--at NAME=SET`` (repeatable) takes ``OUT_PREFIX-NAME.png`` at frame set SET
-instead of those moments, for a session without actions or a verdict (e.g. ``--at start=8 grasp=40
+tab during the action. ``--at NAME=SET ...`` takes ``OUT_PREFIX-NAME.png`` at each frame set SET
+instead of those moments, for a session without actions or a verdict (e.g. ``--at start=8 grasp=32
 end=71``). The docs' review pictures were made this way.
 """
 

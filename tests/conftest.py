@@ -96,8 +96,7 @@ def write_actions(session: Path, cuts: list[int], flags: tuple[str, ...] = ()) -
     """Give an analysed session an ``analysis/actions.json``: action k from frame set ``cuts[k - 1]`` to
     ``cuts[k]`` (as many of the default procedure's five actions as the cuts allow), with these flags."""
     acts = [
-        {"action": k, "name": f"action {k}", "start_set": cuts[k - 1], "end_set": cuts[k], "start_ns": 0, "end_ns": 0, "flags": []}
-        for k in range(1, len(cuts))
+        {"action": k, "name": f"action {k}", "start_set": cuts[k - 1], "end_set": cuts[k], "start_ns": 0, "end_ns": 0, "flags": []} for k in range(1, len(cuts))
     ]
     missing = list(range(len(cuts), 6))
     (session / "analysis" / "actions.json").write_text(json.dumps({"actions": acts, "missing": missing, "flags": list(flags)}))

@@ -63,8 +63,7 @@ class KeypointSettings:
     tracking_confidence: float = _setting(0.5, "minimum score to keep tracking a hand instead of detecting it again (MediaPipe default 0.5)", min=0.0, max=1.0)
     decode_width: int = _setting(
         960,
-        "decode each Motion-JPEG view for the hand landmarker at the smallest JPEG reduced size (1/2, 1/4, 1/8) still at least this wide (px); "
-        "0: full size",
+        "decode each Motion-JPEG view for the hand landmarker at the smallest JPEG reduced size (1/2, 1/4, 1/8) still at least this wide (px); 0: full size",
         min=0,
     )
 

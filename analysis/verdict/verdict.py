@@ -186,7 +186,8 @@ def run(ctx: StepContext) -> list[str]:
 
 def report_lines(report: dict) -> list[str]:
     """The verdict for the terminal: one line, then one per failure, then one per damaged segment."""
-    lines = [f"VERDICT: {report['verdict'].upper()}" + ("" if report["verdict"] == "pass" else f" ({len(report['failures'])} reasons)")]
+    n = len(report["failures"])
+    lines = [f"VERDICT: {report['verdict'].upper()}" + ("" if report["verdict"] == "pass" else f" ({n} reason{'' if n == 1 else 's'})")]
     lines += [f"  {f['rank']}. {f['time_s']:.1f} s [{f['category']}] {f['reason']}" for f in report["failures"]]
     lines += [
         f"  given without frames {d['lost'][0]}..{d['lost'][1]} of stream {d['stream']!r}: {d['file']} is damaged ({d['reason']})"

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -94,28 +95,33 @@ def _assert_same_outputs(session: Path, clean: Path) -> None:
     assert not list((session / "analysis").rglob("*.incomplete")) and not list((session / "analysis").rglob("*.tmp"))  # nothing half-written left
 
 
-@needs_hand_model
-@pytest.mark.slow
-@pytest.mark.parametrize("step", ["keypoints2d", "review"])
-def test_analyze_killed_in_a_long_step_leaves_no_process_and_reruns_as_a_clean_run(station_session: Path, analysed_session, tmp_path: Path, step: str) -> None:
-    """SIGKILL (as the OOM killer sends) during keypoints2d (views in spawned workers) or the review
-    recording: nothing is left running 5 s later, and a rerun gives the clean run's outputs. (Every
-    other step runs in the analyze process itself, as the review does.)"""
-    session = tmp_path / "s"
-    shutil.copytree(station_session, session)
-    cmd = [sys.executable, "-m", "asmcheck", "analyze", str(session), "--set", DETECTION]
+def _kill_analyze(cmd: list[str], wait: Callable[[subprocess.Popen], None]) -> None:
+    """Start ``cmd``, wait with ``wait(proc)`` until it is where it is to be killed, SIGKILL it: nothing of it runs 5 s later."""
     proc = subprocess.Popen(cmd, env=_env(), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        if step == "keypoints2d":
-            _workers(proc, 2, 300)  # keypoints2d runs its views in two or more spawned workers
-        else:
-            _step_started(session, "smooth", 300)  # the review runs after the last step with outputs
+        wait(proc)
         children = psutil.Process(proc.pid).children(recursive=True)
         assert _kill_and_wait(proc, children) == []
     finally:
         proc.kill()
         proc.wait()
-    assert not (session / "analysis" / "review.rrd").exists() or step != "review"  # killed before the review was in place
+
+
+@needs_hand_model
+@pytest.mark.slow
+def test_analyze_killed_in_a_long_step_leaves_no_process_and_reruns_as_a_clean_run(station_session: Path, analysed_session, tmp_path: Path) -> None:
+    """SIGKILL (as the OOM killer sends) during keypoints2d (views in spawned workers), then, in the run
+    after it, during the review recording: each time nothing is left running 5 s later, and the last
+    run gives the clean run's outputs. (Every other step runs in the analyze process itself, as the
+    review does.) One copy of the station session goes through both kills: the second run redoes the
+    keypoints2d the first left unfinished and is killed after it, so both kills cost one analysis."""
+    session = tmp_path / "s"
+    shutil.copytree(station_session, session)
+    cmd = [sys.executable, "-m", "asmcheck", "analyze", str(session), "--set", DETECTION]
+    _kill_analyze(cmd, lambda proc: _workers(proc, 2, 300))  # keypoints2d runs its views in two or more spawned workers
+    assert not (session / "analysis" / ".steps" / "keypoints2d.json").exists()  # killed before keypoints2d was done
+    _kill_analyze(cmd, lambda proc: _step_started(session, "smooth", 300))  # the review runs after the last step with outputs
+    assert not (session / "analysis" / "review.rrd").exists()  # killed before the review was in place
     rerun = subprocess.run(cmd, env=_env(), cwd=REPO, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
     _assert_same_outputs(session, analysed_session.path)

@@ -28,7 +28,6 @@ import psutil
 import pytest
 from conftest import REPO, needs_hand_model, write_session
 
-from analysis.pipeline.batch import analyze_sessions
 from analysis.pipeline.batch_bench import batch_lines
 from analysis.pipeline.ray_executor import ClusterError, RayOptions, check_capacity, is_loopback
 from recorder.errors import AsmcheckError
@@ -147,11 +146,25 @@ def ray_cluster():
         assert left == [], f"Ray processes left running: {left}"
 
 
-def _sessions(root: Path, frames: list[int]) -> Path:
-    """Small synthetic sessions ``s0``, ``s1``, ... with these frame counts (each a different recording)."""
-    for i, n in enumerate(frames):
-        write_session(root / f"s{i}", n_frames=n)
-    return root
+@dataclass(frozen=True)
+class Recordings:
+    """Two small synthetic recordings (``s0`` of 6 frames, ``s1`` of 9) as written (``raw``) and analysed
+    by ``asmcheck analyze FOLDER --jobs 1`` (``local``, the default steps), the reference of the Ray runs."""
+
+    raw: Path
+    local: Path
+    exit_code: int  # of that analyze
+    stdout: str
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory: pytest.TempPathFactory, cli) -> Recordings:
+    root = tmp_path_factory.mktemp("recordings")
+    for i, n in enumerate([6, 9]):
+        write_session(root / "raw" / f"s{i}", n_frames=n)
+    shutil.copytree(root / "raw", root / "local")
+    result = cli("analyze", root / "local", "--jobs", "1")
+    return Recordings(root / "raw", root / "local", result.exit_code, result.stdout)
 
 
 def _output_hashes(session: Path) -> dict[str, dict[str, list]]:
@@ -208,14 +221,14 @@ def test_an_address_with_no_cluster_is_one_line(cli, session_dir: Path) -> None:
 
 @needs_hand_model
 @pytest.mark.slow
-def test_two_node_cluster_gives_the_outputs_of_one_process(ray_cluster: Cluster, tmp_path: Path, cli) -> None:
+def test_two_node_cluster_gives_the_outputs_of_one_process(ray_cluster: Cluster, recordings: Recordings, tmp_path: Path) -> None:
     """Six sessions (three copies each of two recordings) through ``--executor ray --address``: the outputs of
     ``--jobs 1`` on the two recordings, hash for hash, and each line names the node (of the two) that Ray chose."""
-    local = _sessions(tmp_path / "local", [6, 9])
+    local = recordings.local
     on_ray = tmp_path / "ray"
     for i in range(6):
-        shutil.copytree(local / f"s{i % 2}", on_ray / f"s{i}")
-    assert cli("analyze", local, "--jobs", "1").exit_code == 0
+        shutil.copytree(recordings.raw / f"s{i % 2}", on_ray / f"s{i}")
+    assert recordings.exit_code == 0, recordings.stdout
     # a real process: a driver joins the cluster with the environment the cluster was started in (Ray reads its
     # authentication token once per process, and another test of this process may have imported Ray before)
     cmd = [sys.executable, "-m", "asmcheck", "analyze", str(on_ray), "--executor", "ray", "--address", ray_cluster.address]
@@ -248,13 +261,14 @@ def _pool_owner(cluster: Cluster, timeout_s: float) -> psutil.Process:
 
 @needs_hand_model
 @pytest.mark.slow
-def test_a_worker_killed_in_keypoints2d_is_retried_and_resumes(ray_cluster: Cluster, tmp_path: Path) -> None:
+def test_a_worker_killed_in_keypoints2d_is_retried_and_resumes(ray_cluster: Cluster, recordings: Recordings, tmp_path: Path) -> None:
     """SIGKILL the Ray worker running a session's keypoints2d: Ray reruns the task, which skips the steps
-    already done and ends with the outputs of a clean run; the killed worker's view processes are gone."""
-    clean = write_session(tmp_path / "clean" / "s", n_frames=30)
+    already done and ends with the outputs of a clean run (the recording ``s1`` analysed by ``--jobs 1``);
+    the killed worker's view processes are gone."""
+    clean = recordings.local / "s1"
     folder = tmp_path / "ray"
-    shutil.copytree(clean.parent, folder)
-    assert analyze_sessions([clean], steps="review.build:ANALYZE_STEPS")[0].status == "no verdict"
+    shutil.copytree(recordings.raw / "s1", folder / "s")
+    assert recordings.exit_code == 0 and "2 sessions: 2 no verdict" in recordings.stdout, recordings.stdout
     cmd = [sys.executable, "-m", "asmcheck", "analyze", str(folder), "--executor", "ray", "--address", ray_cluster.address, "--cpus-per-session", "2"]
     proc = subprocess.Popen(cmd, env={**ray_cluster.env, "COLUMNS": "200"}, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

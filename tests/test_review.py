@@ -178,23 +178,28 @@ def test_serve_binds_loopback_only(analysed: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium not installed (.ci/run installs it)")
 def test_web_viewer_renders_in_headless_chromium(analysed: Path, tmp_path: Path) -> None:
+    import cv2
     from web_screenshot import screenshot
 
     from review.viewer import serve
 
+    def colours(image: np.ndarray | None) -> int:
+        """Distinct colours (in steps of 8) of a screenshot: a blank or error page has a handful."""
+        return 0 if image is None else len(np.unique(image.reshape(-1, 3) // 8, axis=0))
+
+    def rendered(png: bytes) -> bool:
+        return colours(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)) > 200
+
     server = serve(analysed / "analysis" / "review.rrd")
     png = tmp_path / "viewer.png"
     try:
-        info = screenshot(server.url, png, wait_s=150, settle_s=15)
+        info = screenshot(server.url, png, wait_s=150, settle_s=15, settled=rendered)  # the first shot that shows the viewer, at most 15 s after ready
     finally:
         server.stop()
     assert info["ready"], info
-    import cv2
-
     image = cv2.imread(str(png))
     assert image is not None and image.shape[:2] == (1000, 1600)
-    colours = np.unique(image.reshape(-1, 3) // 8, axis=0)
-    assert len(colours) > 200, "the viewer rendered (almost) nothing"  # a blank or error page has a handful of colours
+    assert colours(image) > 200, "the viewer rendered (almost) nothing"
     keep = Path(REPO / "out" / "test-screenshots")
     keep.mkdir(parents=True, exist_ok=True)
     shutil.copy(png, keep / "review_viewer.png")

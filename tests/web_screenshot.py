@@ -78,11 +78,36 @@ READY_JS = """(() => {
 })()"""
 
 
+def _png(cdp: _Cdp) -> bytes:
+    return base64.b64decode(cdp.call("Page.captureScreenshot", format="png")["data"])
+
+
+def _settled_png(cdp: _Cdp, settle_s: float, settled: Callable[[bytes], bool] | None) -> bytes:
+    """The page as a PNG ``settle_s`` from now or, with ``settled``, the first of the shots taken every
+    2 s before then that ``settled`` accepts (given the PNG's bytes)."""
+    deadline = time.monotonic() + settle_s
+    while settled is not None and time.monotonic() < deadline:
+        png = _png(cdp)
+        if settled(png):
+            return png
+        time.sleep(min(2.0, max(0.0, deadline - time.monotonic())))
+    time.sleep(max(0.0, deadline - time.monotonic()))
+    return _png(cdp)
+
+
 def screenshot(
-    url: str, out: Path, wait_s: float = 150.0, settle_s: float = 20.0, size: tuple[int, int] = (1600, 1000), on_ready: Callable[[_Cdp], None] | None = None
+    url: str,
+    out: Path,
+    wait_s: float = 150.0,
+    settle_s: float = 20.0,
+    size: tuple[int, int] = (1600, 1000),
+    on_ready: Callable[[_Cdp], None] | None = None,
+    settled: Callable[[bytes], bool] | None = None,
 ) -> dict:
     """Load ``url``, wait for the viewer, save a PNG; returns timings. ``on_ready`` gets the DevTools
-    connection once the page is ready, before it settles (e.g. to click in the viewer, :func:`click`)."""
+    connection once the page is ready, before it settles (e.g. to click in the viewer, :func:`click`).
+    The PNG is taken ``settle_s`` after that or, with ``settled``, as soon as ``settled`` accepts one
+    (:func:`_settled_png`)."""
     chromium = find_chromium()
     if chromium is None:
         raise RuntimeError("no chromium found (Debian: apt-get install chromium)")
@@ -123,10 +148,9 @@ def screenshot(
             t_ready = time.monotonic() - t_nav
             if on_ready is not None:
                 on_ready(cdp)
-            time.sleep(settle_s)
-            shot = cdp.call("Page.captureScreenshot", format="png")
-            Path(out).write_bytes(base64.b64decode(shot["data"]))
-            return {"ready": ready, "ready_s": t_ready, "total_s": time.monotonic() - t0}
+            t_settle = time.monotonic()
+            Path(out).write_bytes(_settled_png(cdp, settle_s, settled))
+            return {"ready": ready, "ready_s": t_ready, "settled_s": time.monotonic() - t_settle, "total_s": time.monotonic() - t0}
         finally:
             _stop_group(proc)
 

@@ -432,18 +432,21 @@ def test_serve_on_an_address_of_no_interface_is_one_line(session_dir: Path) -> N
 @needs_hand_model
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
-def test_serve_stops_the_server_on_sigterm_and_sighup(analysed_session, tmp_path: Path, signum: int) -> None:
-    """SIGTERM or SIGHUP of `review --serve` stops the Rerun server as Ctrl-C does: ports free, no process left, one line."""
+def test_serve_stops_the_server_on_sigterm_and_sighup(analysed: Path, tmp_path: Path, signum: int) -> None:
+    """SIGTERM or SIGHUP of `review --serve` stops the Rerun server as Ctrl-C does: ports free, no process left, one line.
+    The session's recording is up to date (no --set: the settings it was analysed with), so the server starts at once."""
     import psutil
 
     from review.viewer import free_port
 
     session = tmp_path / "s"
-    shutil.copytree(analysed_session.path, session)
+    shutil.copytree(analysed, session)
+    rrd = session / "analysis" / "review.rrd"
+    built = rrd.stat().st_mtime_ns
     grpc_port, web_port = free_port(), free_port()
     log, errors = tmp_path / "out.txt", tmp_path / "err.txt"
     with open(log, "w") as out, open(errors, "w") as err_file:
-        args = ("review", session, "--serve", "--port", grpc_port, "--web-port", web_port, "--set", DETECTION)
+        args = ("review", session, "--serve", "--port", grpc_port, "--web-port", web_port)
         proc = _asmcheck(*args, stdout=out, stderr=err_file)
     deadline = time.monotonic() + 300
     while "open http" not in log.read_text() and time.monotonic() < deadline and proc.poll() is None:
@@ -460,3 +463,4 @@ def test_serve_stops_the_server_on_sigterm_and_sighup(analysed_session, tmp_path
     for port in (grpc_port, web_port):
         with socket.socket() as s:
             s.bind(("127.0.0.1", port))  # free again
+    assert rrd.stat().st_mtime_ns == built  # served as it was, not built again

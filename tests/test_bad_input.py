@@ -5,7 +5,7 @@ tolerated (a damaged segment is read past and reported, an unreadable step manif
 The faults run through the console script's entry point (``asmcheck.cli.main``) in the test process, one
 after another, with its stdout, stderr, log lines and exit code captured (``conftest.run_main``); each works
 on its own copy of a five-frame synthetic session (or a copy of a shipped model folder). The tolerated
-faults run as real ``python -m asmcheck`` processes.
+faults run through the same entry point, one command each.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, assert_one_line_error, damage_segment, run_cli, run_main, write_session
+from conftest import REPO, assert_one_line_error, damage_segment, run_main, write_session
 from motion_fakes import motion, write_fpha
 
 pytestmark = pytest.mark.slow
@@ -337,7 +337,7 @@ def test_a_damaged_segment_is_tolerated_and_reported(tmp_path: Path, stream: str
     s = write_session(tmp_path / "s", n_frames=40)
     path = damage_segment(s, stream, how, segment)
     before = folder_hash(s)
-    result = run_cli("review", s, "--save", tmp_path / "out.rrd")
+    result = run_main("review", s, "--save", tmp_path / "out.rrd")
     assert result.returncode in (0, 1) and "Traceback" not in result.stderr, result.stderr
     assert f"{path}: damaged segment" in result.stdout
     assert folder_hash(s) == before
@@ -347,7 +347,7 @@ def test_a_torn_events_log_line_is_left_out(tmp_path: Path) -> None:
     s = write_session(tmp_path / "s", n_frames=5)
     with (s / "events.jsonl").open("ab") as fh:
         fh.write(b'{"kind": "\xff"}\n')
-    result = run_cli("info", s)
+    result = run_main("info", s)
     assert result.returncode == 0 and "Traceback" not in result.stderr, result.stderr
 
 

@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from conftest import REPO, SHARED_DATA
+from conftest import SHARED_DATA, run_main
 
 from analysis.calibration.boards import CalibSettings, Detection, canonical_orientation, detect_corners
 from analysis.calibration.calibrate import calibrate_rig
@@ -197,21 +194,19 @@ def test_session_in_calibration_mode(calibration_boards: Path, tmp_path: Path) -
 
 
 @pytest.mark.slow
-def test_calibrate_checks_its_output_first_and_writes_to_the_working_directory(tmp_path: Path) -> None:
-    """--out is tried before any image is read; without --out the rig goes to <DIR name>.json in the working directory."""
-
-    def run(*args: str | Path) -> subprocess.CompletedProcess:
-        env = {**os.environ, "COLUMNS": "200", "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-        return subprocess.run([sys.executable, "-m", "asmcheck", *map(str, args)], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
-
+def test_calibrate_checks_its_output_first_and_writes_to_the_working_directory(tmp_path: Path, monkeypatch) -> None:
+    """--out is tried before any image is read; without --out the rig goes to <DIR name>.json in the working directory
+    (the console script's entry point, run in this process from ``tmp_path``)."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("COLUMNS", "200")
     (tmp_path / "boards").mkdir()
     blocker = tmp_path / "file"
     blocker.write_text("")
-    r = run("calibrate", tmp_path / "boards", "--out", blocker / "rig.json")
+    r = run_main("calibrate", tmp_path / "boards", "--out", blocker / "rig.json")
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     assert lines[0].startswith(f"asmcheck: error: {blocker / 'rig.json'}: cannot be written (")
     (tmp_path / "boards.json").write_text("{}")
-    r = run("calibrate", "boards")
+    r = run_main("calibrate", "boards")
     assert r.returncode == 2 and "boards.json: already exists" in r.stderr, r.stderr
-    assert "working directory" in run("calibrate", "run", "--help").stdout
+    assert "working directory" in run_main("calibrate", "run", "--help").stdout

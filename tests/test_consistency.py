@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import av
 import numpy as np
 import pytest
-from conftest import REPO, small_rig, write_session
+from conftest import run_main, small_rig, write_session
 
 from recorder.consistency import StreamFacts, check_cameras, check_depth_pixel_format, check_image_sizes, timing_problems
 from recorder.errors import CalibrationError, SessionError
@@ -19,8 +17,8 @@ from recorder.rig import save_rig
 
 
 def _asmcheck(*args: str | Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "asmcheck", *map(str, args)], capture_output=True, text=True, env=env, timeout=300)
+    """The console script's entry point on ``args``, in this process (``conftest.run_main``)."""
+    return run_main(*args)
 
 
 def _refused(result: subprocess.CompletedProcess[str], file: str, *words: str) -> str:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, TINY_TRAINING
+from conftest import REPO, TINY_TRAINING, run_main
 from motion_fakes import motion, write_fpha
 
 from analysis.model_checks import read_state_dict
@@ -28,7 +28,8 @@ SHIPPED = REPO / "asmcheck" / "models"
 
 
 def asmcheck(*args: str | Path) -> subprocess.CompletedProcess:
-    """The real command line, in a new process (how a user runs it)."""
+    """The real command line, in a new process (how a user runs it), for the pickle payload; the other broken
+    files go through the console script's entry point in this process (:func:`conftest.run_main`)."""
     env = {**os.environ, "COLUMNS": "200", "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     return subprocess.run([sys.executable, "-m", "asmcheck", *map(str, args)], capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
 
@@ -129,7 +130,7 @@ def edit_manifest(folder: Path, edit) -> Path:
 
 
 def eval_stages(folder: Path) -> subprocess.CompletedProcess:
-    return asmcheck("eval", "stages", "--models", folder, "--sessions", folder / "never-read")  # the models are loaded first
+    return run_main("eval", "stages", "--models", folder, "--sessions", folder / "never-read")  # the models are loaded first
 
 
 def test_the_shipped_models_load() -> None:
@@ -205,7 +206,7 @@ def test_a_pickle_in_place_of_the_similarity_weights_is_one_line(tmp_path: Path,
     folder = similarity_folder(tmp_path)
     marker = tmp_path / "marker"
     write_payload(folder / "model.safetensors", marker)
-    one_line_error(asmcheck("eval", "similarity", "--model", folder, "--data", fpha), f"{folder / 'model.safetensors'}: not a safetensors file")
+    one_line_error(run_main("eval", "similarity", "--model", folder, "--data", fpha), f"{folder / 'model.safetensors'}: not a safetensors file")
     assert not marker.exists()
 
 
@@ -214,7 +215,7 @@ def test_truncated_similarity_weights_are_one_line(tmp_path: Path, fpha: str) ->
     folder = similarity_folder(tmp_path)
     weights = folder / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
-    one_line_error(asmcheck("eval", "similarity", "--model", folder, "--data", fpha), f"{weights}: not a safetensors file", "a truncated file")
+    one_line_error(run_main("eval", "similarity", "--model", folder, "--data", fpha), f"{weights}: not a safetensors file", "a truncated file")
 
 
 @pytest.mark.slow
@@ -224,7 +225,7 @@ def test_a_wrong_d_model_is_one_line(tmp_path: Path, fpha: str) -> None:
     meta["config"]["d_model"] = 32
     (folder / "model.json").write_text(json.dumps(meta))
     one_line_error(
-        asmcheck("eval", "similarity", "--model", folder, "--data", fpha),
+        run_main("eval", "similarity", "--model", folder, "--data", fpha),
         f"{folder / 'model.safetensors'}: does not fit the network of model.json (d_model 32, ff 128, 2 layers)",
         "tensors of another shape",
     )

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DETECTION, SHARED_DATA, damage_segment, needs_hand_model, run_cli, small_rig, small_streams
+from conftest import DETECTION, SHARED_DATA, damage_segment, needs_hand_model, run_main, small_rig, small_streams
 
 from analysis.hands.fusion import REASONS
 from analysis.hands.keypoints3d import read_keypoints3d
@@ -118,7 +118,7 @@ def test_damage_record_per_step(session_dir: Path) -> None:
 @pytest.mark.parametrize(("stream", "how", "segment"), [("left", "random", 1), ("kinect_depth", "random", 2)])
 def test_analyze_reads_past_a_damaged_segment(session_dir: Path, stream: str, how: str, segment: int) -> None:
     path = damage_segment(session_dir, stream, how, segment)
-    result = run_cli("analyze", session_dir)
+    result = run_main("analyze", session_dir)  # the console script's entry point, its stderr and warnings
     assert result.returncode == 0, result.stderr  # no verdict (no stage models): the damage is reported
     assert "Traceback" not in result.stderr
     assert f"{path}: damaged segment" in result.stdout

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DETECTION, REPO, damage_segment, needs_hand_model, run_cli, write_actions
+from conftest import DETECTION, REPO, damage_segment, needs_hand_model, run_main, write_actions
 
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.stages.step import read_stages
@@ -404,7 +404,7 @@ def test_reasons_are_ordered_structural_first_and_placed() -> None:
 def test_review_save_goes_past_a_damaged_segment(session_dir: Path, tmp_path: Path, stream: str, how: str, segment: int, lost: str) -> None:
     path = damage_segment(session_dir, stream, how, segment)
     out = tmp_path / "out.rrd"
-    result = run_cli("review", session_dir, "--save", out)
+    result = run_main("review", session_dir, "--save", out)  # the console script's entry point, its stderr and warnings
     assert result.returncode == 0, result.stderr
     reader = "review.build" if stream == "left" else "recorder.session"  # the review logs what its video workers met
     assert "Traceback" not in result.stderr and f"WARNING {reader}: {path}: damaged segment" in result.stderr

@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, SHARED_DATA
+from conftest import SHARED_DATA, run_main
 from motion_fakes import motion, write_fpha
 
 from analysis.similarity.features import Normalisation, best_threshold, draw_pairs, dtw_distance, features, pair_metrics, resample
@@ -169,9 +166,7 @@ def test_simulated_motions_follow_the_simulator_truth() -> None:
 def test_eval_similarity_with_too_few_actions_is_one_line(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     write_fpha(tmp_path / "fpha", [motion(0, 20, rng, subject="Subject_1") for _ in range(4)])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-m", "asmcheck", "eval", "similarity", "--data", f"fpha:{tmp_path / 'fpha'}", "--protocol", "a", "--epochs", "1"]
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    r = run_main("eval", "similarity", "--data", f"fpha:{tmp_path / 'fpha'}", "--protocol", "a", "--epochs", "1")  # the console script's entry point
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.splitlines()[-1] == (
         "asmcheck: error: too few actions to pair: 4 sequence(s) of 1 action(s); need two actions, one of them with two sequences"

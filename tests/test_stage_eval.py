@@ -5,13 +5,11 @@ from __future__ import annotations
 
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, TrainedModels
+from conftest import TrainedModels, run_main
 
 from analysis.stages.models import StageModels
 from recorder.config import load_procedure
@@ -83,8 +81,7 @@ def test_stages_step_and_eval_run(tiny_sessions: list[Path], tiny_single_model: 
     np.testing.assert_array_equal(table["active"], ev.active)  # the step (lazy, active cell only) and the evaluation agree
     s = summarise([ev], 6)
     assert 0.0 <= s["timeline_accuracy"] <= 1.0 and np.array(s["confusion"]).sum() > 0
-    cmd = [sys.executable, "-m", "asmcheck", "eval", "stages", "--models", str(tiny_single_model.path), "--sessions", str(session)]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600)
+    r = run_main("eval", "stages", "--models", tiny_single_model.path, "--sessions", session)  # the console script's entry point
     assert r.returncode == 0, r.stderr
     out = r.stdout.splitlines()
     assert out[-1] == f"timeline accuracy: {s['timeline_accuracy']:.3f}" and any(line.startswith("  accuracy per view  kinect ") for line in out)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DETECTION, REPO, damage_segment, needs_hand_model, run_cli, write_actions
+from conftest import DETECTION, REPO, damage_segment, needs_hand_model, run_main, write_actions
 
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.stages.step import read_stages
@@ -178,23 +178,28 @@ def test_serve_binds_loopback_only(analysed: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium not installed (.ci/run installs it)")
 def test_web_viewer_renders_in_headless_chromium(analysed: Path, tmp_path: Path) -> None:
+    import cv2
     from web_screenshot import screenshot
 
     from review.viewer import serve
 
+    def colours(image: np.ndarray | None) -> int:
+        """Distinct colours (in steps of 8) of a screenshot: a blank or error page has a handful."""
+        return 0 if image is None else len(np.unique(image.reshape(-1, 3) // 8, axis=0))
+
+    def rendered(png: bytes) -> bool:
+        return colours(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)) > 200
+
     server = serve(analysed / "analysis" / "review.rrd")
     png = tmp_path / "viewer.png"
     try:
-        info = screenshot(server.url, png, wait_s=150, settle_s=15)
+        info = screenshot(server.url, png, wait_s=150, settle_s=15, settled=rendered)  # the first shot that shows the viewer, at most 15 s after ready
     finally:
         server.stop()
     assert info["ready"], info
-    import cv2
-
     image = cv2.imread(str(png))
     assert image is not None and image.shape[:2] == (1000, 1600)
-    colours = np.unique(image.reshape(-1, 3) // 8, axis=0)
-    assert len(colours) > 200, "the viewer rendered (almost) nothing"  # a blank or error page has a handful of colours
+    assert colours(image) > 200, "the viewer rendered (almost) nothing"
     keep = Path(REPO / "out" / "test-screenshots")
     keep.mkdir(parents=True, exist_ok=True)
     shutil.copy(png, keep / "review_viewer.png")
@@ -407,7 +412,7 @@ def test_reasons_are_ordered_structural_first_and_placed() -> None:
 def test_review_save_goes_past_a_damaged_segment(session_dir: Path, tmp_path: Path, stream: str, how: str, segment: int, lost: str) -> None:
     path = damage_segment(session_dir, stream, how, segment)
     out = tmp_path / "out.rrd"
-    result = run_cli("review", session_dir, "--save", out)
+    result = run_main("review", session_dir, "--save", out)  # the console script's entry point, its stderr and warnings
     assert result.returncode == 0, result.stderr
     reader = "review.build" if stream == "left" else "recorder.session"  # the review logs what its video workers met
     assert "Traceback" not in result.stderr and f"WARNING {reader}: {path}: damaged segment" in result.stderr
@@ -435,18 +440,21 @@ def test_serve_on_an_address_of_no_interface_is_one_line(session_dir: Path) -> N
 @needs_hand_model
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
-def test_serve_stops_the_server_on_sigterm_and_sighup(analysed_session, tmp_path: Path, signum: int) -> None:
-    """SIGTERM or SIGHUP of `review --serve` stops the Rerun server as Ctrl-C does: ports free, no process left, one line."""
+def test_serve_stops_the_server_on_sigterm_and_sighup(analysed: Path, tmp_path: Path, signum: int) -> None:
+    """SIGTERM or SIGHUP of `review --serve` stops the Rerun server as Ctrl-C does: ports free, no process left, one line.
+    The session's recording is up to date (no --set: the settings it was analysed with), so the server starts at once."""
     import psutil
 
     from review.viewer import free_port
 
     session = tmp_path / "s"
-    shutil.copytree(analysed_session.path, session)
+    shutil.copytree(analysed, session)
+    rrd = session / "analysis" / "review.rrd"
+    built = rrd.stat().st_mtime_ns
     grpc_port, web_port = free_port(), free_port()
     log, errors = tmp_path / "out.txt", tmp_path / "err.txt"
     with open(log, "w") as out, open(errors, "w") as err_file:
-        args = ("review", session, "--serve", "--port", grpc_port, "--web-port", web_port, "--set", DETECTION)
+        args = ("review", session, "--serve", "--port", grpc_port, "--web-port", web_port)
         proc = _asmcheck(*args, stdout=out, stderr=err_file)
     deadline = time.monotonic() + 300
     while "open http" not in log.read_text() and time.monotonic() < deadline and proc.poll() is None:
@@ -463,3 +471,4 @@ def test_serve_stops_the_server_on_sigterm_and_sighup(analysed_session, tmp_path
     for port in (grpc_port, web_port):
         with socket.socket() as s:
             s.bind(("127.0.0.1", port))  # free again
+    assert rrd.stat().st_mtime_ns == built  # served as it was, not built again

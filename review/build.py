@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -23,7 +23,6 @@ from analysis.hands import keypoints2d as kp2d_step
 from analysis.hands import keypoints3d as kp3d_step
 from analysis.pipeline import sync as sync_step
 from analysis.pipeline.context import StepContext
-from analysis.pipeline.frames import colour_frames, reduction_for
 from analysis.pipeline.runner import STEPS as PIPELINE_STEPS
 from analysis.pipeline.runner import Step
 from analysis.pipeline.sync import read_frame_sets
@@ -61,7 +60,7 @@ from review.log import (
 from review.template_ghost import place_at_start
 from review.truth_log import log_truth
 from review.verdict_log import log_similarity, log_verdict
-from review.video import encode_h264, encode_jpeg
+from review.video import encode_h264, encode_jpeg, encode_view, every_frame
 
 logger = logging.getLogger(__name__)
 
@@ -97,37 +96,6 @@ def _frame_sets(session: Session, procedure: Procedure) -> sync_step.FrameSets:
     return sync_step.match_frame_sets(
         {n: session.timestamps(n).host_time_ns for n in names}, {n: session.streams[n].spec.fps for n in names}, procedure.settings.sync
     )
-
-
-def _every_frame(
-    session: Session, name: str, on_damage: Callable[[DamagedSegment], None], start: int = 0, stop: int | None = None, reduction: int = 1
-) -> Iterator[np.ndarray]:
-    """Frames ``start .. stop-1`` of a stream at ``1 / reduction`` size (:func:`~analysis.pipeline.frames.colour_frames`), a
-    black frame for each one a damaged segment lost (the video keeps one frame per camera frame)."""
-    spec = session.streams[name].spec
-    stop = session.frame_count(name) if stop is None else stop
-    black = np.zeros((-(-spec.height // reduction), -(-spec.width // reduction), 3), np.uint8)
-    index = start
-    for i, image in colour_frames(session, name, np.arange(start, stop), reduction, on_damage):
-        for _ in range(index, i):
-            yield black
-        yield image
-        index = i + 1
-    for _ in range(index, stop):
-        yield black
-
-
-def encode_view(session_path: Path, name: str, width: int, crf: int) -> tuple[bytes, list[DamagedSegment]]:
-    """One colour stream as an H.264 MP4 at the review size (a worker process): every frame at the
-    smallest JPEG reduced size still ``width`` wide (:func:`~analysis.pipeline.frames.reduction_for`),
-    and the damaged segments read past (logged by the parent, which has the logging set up)."""
-    logging.disable(logging.WARNING)  # this worker process's warnings: the damaged segments, returned
-    session = open_session(session_path)
-    spec = session.streams[name].spec
-    r = reduction_for(spec.width, width)
-    damaged: list[DamagedSegment] = []
-    mp4 = encode_h264(_every_frame(session, name, damaged.append, reduction=r), spec.fps, -(-spec.width // r), -(-spec.height // r), crf=crf)
-    return mp4, damaged
 
 
 def _encode_views(session: Session, names: list[str], width: int, crf: int, workers: int | None) -> dict[str, tuple[bytes, list[DamagedSegment]]]:
@@ -348,7 +316,7 @@ def _log_template_videos(
             runs = np.split(need, np.flatnonzero(np.diff(need) < 0) + 1)  # non-decreasing runs (one per action)
             for run_ in runs:
                 lo, hi = int(run_.min()), int(run_.max())
-                cache = {lo + i: f for i, f in enumerate(_every_frame(tsession, name, on_damage, lo, hi + 1, reduction=2))}
+                cache = {lo + i: f for i, f in enumerate(every_frame(tsession, name, on_damage, lo, hi + 1, reduction=2))}
                 for i in run_:
                     yield cache[int(i)]
 

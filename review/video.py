@@ -3,18 +3,25 @@
 A session's colour streams are Motion-JPEG segments, cheap to write at the station but large.
 For review each stream is re-encoded once into an in-memory MP4 (libx264 from PyAV's wheel, no
 B-frames so every decoder Rerun uses can follow it), which the recording embeds; the fallback is
-JPEG-encoded frames at a decimated rate (``EncodedImage``).
+JPEG-encoded frames at a decimated rate (``EncodedImage``). :func:`encode_view` is what a worker
+process of the review runs for one stream.
 """
 
 from __future__ import annotations
 
 import io
-from collections.abc import Iterable
+import logging
+from collections.abc import Callable, Iterable, Iterator
 from fractions import Fraction
+from pathlib import Path
 
 import av
 import cv2
 import numpy as np
+
+from analysis.pipeline.frames import colour_frames, reduction_for
+from recorder.session import Session, open_session
+from recorder.video import DamagedSegment
 
 
 def encode_h264(frames: Iterable[np.ndarray], fps: float, width: int, height: int, crf: int = 30, preset: str = "veryfast") -> bytes:
@@ -46,3 +53,36 @@ def encode_jpeg(image: np.ndarray, quality: int = 80) -> bytes:
     if not ok:
         raise ValueError("JPEG encoding failed")
     return data.tobytes()
+
+
+def every_frame(
+    session: Session, name: str, on_damage: Callable[[DamagedSegment], None], start: int = 0, stop: int | None = None, reduction: int = 1
+) -> Iterator[np.ndarray]:
+    """Frames ``start .. stop-1`` of a stream at ``1 / reduction`` size (:func:`~analysis.pipeline.frames.colour_frames`), a
+    black frame for each one a damaged segment lost (the video keeps one frame per camera frame)."""
+    spec = session.streams[name].spec
+    stop = session.frame_count(name) if stop is None else stop
+    black = np.zeros((-(-spec.height // reduction), -(-spec.width // reduction), 3), np.uint8)
+    index = start
+    for i, image in colour_frames(session, name, np.arange(start, stop), reduction, on_damage):
+        for _ in range(index, i):
+            yield black
+        yield image
+        index = i + 1
+    for _ in range(index, stop):
+        yield black
+
+
+def encode_view(session_path: Path, name: str, width: int, crf: int) -> tuple[bytes, list[DamagedSegment]]:
+    """One colour stream as an H.264 MP4 at the review size (a worker process): every frame at the
+    smallest JPEG reduced size still ``width`` wide (:func:`~analysis.pipeline.frames.reduction_for`),
+    and the damaged segments read past (logged by the parent, which has the logging set up). It lives
+    here, apart from the recording's builder, so that a worker process imports only the decoder and
+    the encoder (not Rerun and the analysis steps)."""
+    logging.disable(logging.WARNING)  # this worker process's warnings: the damaged segments, returned
+    session = open_session(session_path)
+    spec = session.streams[name].spec
+    r = reduction_for(spec.width, width)
+    damaged: list[DamagedSegment] = []
+    mp4 = encode_h264(every_frame(session, name, damaged.append, reduction=r), spec.fps, -(-spec.width // r), -(-spec.height // r), crf=crf)
+    return mp4, damaged

@@ -158,7 +158,7 @@ class ScoreSettings:
         0.01, "share of correct actions a template's leave-one-out threshold may fail (with thresholds from good repetitions)", min=0.0, max=0.5,
         min_exclusive=True,
     )  # fmt: skip
-    combine: Literal["median", "max"] = _setting("median", "an action's similarity to a template of several repetitions: their median or the best")
+    combine: Literal["median", "max"] = _setting("max", "an action's similarity to a template of several repetitions: the best (max) or their median")
     min_hand_share: float = _setting(0.3, "an action is scored only if the hand was fused in at least this share of its frame sets", min=0.0, max=1.0)
 
 

@@ -83,6 +83,7 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
         }
         joints, share = action_motion(X, act["start_set"], act["end_set"])
         row["hand_share"] = round(share, 3)
+        never = unfused_joints(joints)
         refs = [r for r in (fused_span(j) for j in template.action_joints(aid)) if scorable(r)]
         if not refs or th is None:
             row.update(
@@ -93,10 +94,10 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
                 scored=False, similarity=None, per_repetition=[], passed=False,
                 reason=f"not scored: the hand was fused in {share:.0%} of the action's frame sets (needs {settings.min_hand_share:.0%})",
             )  # fmt: skip
-        elif len(unfused_joints(joints)):
+        elif len(never):
             row.update(
                 scored=False, similarity=None, per_repetition=[], passed=False,
-                reason=f"not scored: joint {', '.join(map(str, unfused_joints(joints)))} of the hand was fused in none of the action's frame sets",
+                reason=f"not scored: joint {', '.join(map(str, never))} of the hand was fused in none of the action's frame sets",
             )  # fmt: skip
         else:
             first = len(motions)

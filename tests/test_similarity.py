@@ -79,6 +79,16 @@ def test_dtw_pairs_and_metrics() -> None:
     lab = np.array(labels)
     assert pairs[:, 2].sum() == 100 and np.all(pairs[:, 0] != pairs[:, 1])
     assert np.all((lab[pairs[:, 0]] == lab[pairs[:, 1]]) == pairs[:, 2].astype(bool))
+    # the verdict's pairs: a share of the different pairs set an action against its own wrong motion
+    labels = ["1"] * 6 + ["1-wrong-motion"] * 3 + ["2"] * 6
+    lab = np.array(labels)
+    for share, lo, hi in ((0.0, 0, 60), (0.7, 120, 160), (1.0, 200, 200)):
+        pairs = draw_pairs(labels, 400, np.random.default_rng(1), wrong_share=share)
+        diff = pairs[pairs[:, 2] == 0]
+        own = np.sum(np.char.replace(lab[diff[:, 0]], "-wrong-motion", "") == np.char.replace(lab[diff[:, 1]], "-wrong-motion", ""))
+        assert len(diff) == 200 and lo <= own <= hi, (share, own)
+        assert np.all((lab[pairs[:, 0]] == lab[pairs[:, 1]]) == pairs[:, 2].astype(bool))
+    assert np.array_equal(draw_pairs(["a", "a", "b"], 10, np.random.default_rng(0), 0.7), draw_pairs(["a", "a", "b"], 10, np.random.default_rng(0)))
     scores = np.array([0.9, 0.8, 0.3, 0.1])
     same = np.array([1, 1, 0, 0])
     th = best_threshold(scores, same)
@@ -129,7 +139,7 @@ def test_train_and_eval_similarity_commands(tmp_path: Path, cli) -> None:
 @pytest.mark.slow
 def test_simulated_motions_follow_the_simulator_truth() -> None:
     """sim:N motions: one per executed action, cut around grasp..release, noisy, wrong-motion actions labelled apart."""
-    from analysis.similarity.motion_data import SimulatedNoise, simulated_motions
+    from analysis.similarity.motion_data import CUT_LAG_S, CUT_LEAD_S, SimulatedNoise, simulated_motions
     from analysis.verdict.motion_sources import load_data, parse_data_spec
     from recorder.config import load_procedure
     from recorder.sim.motion import OperatorStyle, action_windows, build_timeline, hand_joints
@@ -148,12 +158,26 @@ def test_simulated_motions_follow_the_simulator_truth() -> None:
     assert all(np.array_equal(a.joints, b.joints, equal_nan=True) for a, b in zip(motions, again))
     assert any(np.isnan(m.joints).any() for m in motions)
     assert not np.array_equal(simulated_motions(12, seed=4)[0].joints, motions[0].joints)
+    # training draws fresh fusion-like noise on the true motion every epoch; a motion without one keeps its joints' errors
+    from analysis.similarity.model import _augment
+
+    m = motions[0]
+    assert m.clean is not None and m.noise is not None and m.clean.shape == m.joints.shape and np.all(np.isfinite(m.clean))
+    a, b = (_augment(m, np.random.default_rng(k)) for k in (0, 1))
+    assert not np.allclose(a[0], b[0]) and np.isfinite(a[[0, -1]]).all()
+    # a fused action whose fingertip was seen in two frame sets only still jitters into a usable motion
+    sparse = m.clean.copy()
+    sparse[1:-1, 8] = np.nan
+    from analysis.similarity.motion_data import Motion
+
+    for k in range(20):
+        features(_augment(Motion(sparse, "1", "s", "s"), np.random.default_rng(k)), Normalisation())
     # without noise and drops, the motion is the simulator's true hand over the action's window
     quiet = SimulatedNoise(wrist_mm=0, joint_mm=0, bias_mm=0, burst_rate=0, gap_rate=0, cut_s=0)
     clean = simulated_motions(2, seed=3, noise=quiet, wrong_share=0.0)
     station = Station.build(procedure, np.random.default_rng([3, 0, 2]))
     timeline = build_timeline(procedure, station, OperatorStyle.sample(0), "none", np.random.default_rng([3, 0, 3]))
-    action, _, start, end = action_windows(timeline, lead_s=0.4, lag_s=1.0)[0]
+    action, _, start, end = action_windows(timeline, lead_s=CUT_LEAD_S, lag_s=CUT_LAG_S)[0]
     assert clean[0].action == str(action) == "1"
     np.testing.assert_allclose(clean[0].joints, hand_joints(timeline, np.arange(start, end, 0.1)))
     assert len(load_data("sim:2")) == 10

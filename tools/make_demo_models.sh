@@ -3,15 +3,17 @@
 #
 #   bash tools/make_demo_models.sh WORKDIR      (about 2 hours on 2 cores; WORKDIR needs ~3 GB)
 #
-# 1. simulate 12 correct sessions; train group stage models on them (they cut the actions of the
-#    fine-tuning sessions) and the single stage classifier the demo ships (96 px, 10 epochs);
-# 2. simulate the fine-tuning sessions: 16 correct, 14 with a wrong-motion action (seeds 40-51,
-#    100-103, 120-129, 140-145; operators 0-11: none of them is in the demo);
-# 3. analyse them (MediaPipe thresholds for the rendered hand, as the demo analyses);
+# 1. simulate 12 correct sessions; train group stage models on them and the single stage classifier
+#    the demo ships (96 px, 10 epochs);
+# 2. simulate the fine-tuning suites (every deviation mode: 2 sessions each of seed 202 and 3 of seed
+#    404, operators 3000-3999) and a calibration suite (8 correct, 8 with a wrong-motion action, seed
+#    808, operators 8000-8999); none of their operators is in the demo or the held-out verdict suite;
+# 3. analyse them with the single classifier (MediaPipe thresholds for the rendered hand, as the demo analyses);
 # 4. pretrain the Siamese model on 300 simulated operators' actions from the simulator's motion
-#    model (sim:300, nothing rendered), then fine-tune it on the analysed sessions' actions;
-# 5. register a correct session as the template and calibrate the threshold on the fine-tuning
-#    sessions (`asmcheck eval score`), written to calibration.json beside the model.
+#    model (sim:300, nothing rendered, fresh fusion-like noise every epoch), then fine-tune it on the
+#    same together with the fine-tuning suites' actions (their fused hands);
+# 5. register three correct calibration sessions as a template and calibrate the threshold on the
+#    other thirteen (`asmcheck eval score`), written to calibration.json beside the model.
 # Results vary slightly from run to run (thread scheduling in training); docs/benchmarks.md gives the
 # figures of the shipped model.
 set -euo pipefail
@@ -25,30 +27,33 @@ sim() { [ -f "$1/session.json" ] || "$A" simulate "$1" --seed "$2" --operator "$
 for i in $(seq 0 11); do sim "s$i" $((40 + i)) "$i" none; done
 [ -f stages/manifest.json ] || "$A" train stages --sessions s0 s1 s2 s3 s4 s6 s7 s8 s9 s10 s11 s5 --mode group --out stages
 [ -f single/manifest.json ] || "$A" train stages --sessions s0 s1 s2 s3 s4 s6 s7 s8 s9 s10 s11 s5 --mode single --imgsz 96 --epochs 10 --out single
-G=(--set "settings.stages.models=\"$WORK/stages\"")
+G=(--set "settings.stages.models=\"$WORK/single\"")
+analyze() { "$A" analyze "$1" --jobs 2 "${K[@]}" "${G[@]}" || [ $? -eq 1 ]; }  # a folder's exit code is 1 when a verdict is FAIL
 
-for i in 0 1 2 3; do sim "w$i" $((100 + i)) $((8 + i)) wrong-motion; done
-for i in $(seq 0 9); do sim "x$i" $((120 + i)) $(((i * 3) % 12)) wrong-motion; done
-for i in $(seq 0 5); do sim "c$i" $((140 + i)) $(((i * 5 + 1) % 12)) none; done
-FT=(s0 s1 s2 s3 s4 s6 s7 s8 s10 s11 w0 w1 w2 w3 x0 x1 x2 x3 x4 x5 x6 x7 x8 x9 c0 c1 c2 c3 c4 c5)
-mkdir -p ft && for s in "${FT[@]}" s9; do
-  "$A" analyze "$s" "${K[@]}" "${G[@]}" || true   # exit code 0/1 is the verdict (none yet without a model)
-  [ "$s" = s9 ] || ln -sfn "$WORK/$s" "ft/$s"
+for x in "ft-a 2 202" "ft-b 3 404"; do
+  set -- $x
+  "$A" simulate suite "$1" --per-mode "$2" --seed "$3" --operators 3000-3999 --jobs 2
+  analyze "$1"
 done
+"$A" simulate suite cal --per-mode 8 --modes none,wrong-motion --seed 808 --operators 8000-8999 --jobs 2
+analyze cal
 
 [ -f base/model.json ] || "$A" train similarity --data sim:300 --epochs 15 --out base
-[ -f model/model.json ] || "$A" train similarity --data "sessions:$WORK/ft" --init base --out model
-T=(--set "templates.dir=\"$WORK/templates\"")
-[ -d templates ] || "$A" template add s9 --templates templates "${K[@]}" "${G[@]}"
-"$A" eval score --sessions "${FT[@]}" --model model "${K[@]}" "${G[@]}" "${T[@]}" | tee evalscore.txt
+[ -f model/model.json ] || "$A" train similarity --data sim:300 --data sessions:ft-a --data sessions:ft-b --init base --epochs 10 --out model
+T=(--set "templates.dir=\"$WORK/cal-templates\"")
+# cal/none-002's first action has its hand in 23% of its frame sets, under what a template needs
+[ -d cal-templates ] || "$A" template add cal/none-000 cal/none-001 cal/none-003 --templates cal-templates "${K[@]}" "${G[@]}"
+CAL=(cal/none-002 cal/none-00{4,5,6,7} cal/wrong-motion-00{0,1,2,3,4,5,6,7})
+"$A" eval score --sessions "${CAL[@]}" --model model "${K[@]}" "${G[@]}" "${T[@]}" | tee evalscore.txt
 python3 - "$WORK" <<'EOF'
 import json, re, sys
 from pathlib import Path
 work = Path(sys.argv[1])
-last = (work / "evalscore.txt").read_text().strip().splitlines()[-1]
-m = re.match(r"threshold: ([0-9.]+)\s+\(accuracy ([0-9.]+), ROC-AUC ([0-9.]+) over (\d+) scored actions\)", last)
+text = (work / "evalscore.txt").read_text()
+m = re.search(r"^threshold: ([0-9.]+)\s+\(labelled: accuracy ([0-9.]+), ROC-AUC ([0-9.]+) over (\d+) scored actions\)", text, re.M)
 th, acc, auc, n = float(m[1]), float(m[2]), float(m[3]), int(m[4])
-cal = {"threshold": th, "accuracy": acc, "roc_auc": auc, "actions": n, "how": "asmcheck eval score on the 30 fine-tuning sessions (tools/make_demo_models.sh)"}
+how = "asmcheck eval score on 13 sessions no model saw (5 correct, 8 with a wrong-motion action; seed 808, operators 8000-8999) against a template of 3 other correct ones of that suite (tools/make_demo_models.sh)"
+cal = {"threshold": th, "accuracy": acc, "roc_auc": auc, "actions": n, "how": how}
 (work / "model" / "calibration.json").write_text(json.dumps(cal, indent=2) + "\n")
 print(f"wrote {work / 'model' / 'calibration.json'}: threshold {th}")
 EOF

@@ -8,7 +8,8 @@
 # 2. render the suite (PER_MODE sessions of every deviation mode), analyse it, `asmcheck eval verdicts`;
 # 3. render a labelled set (5 correct, 5 wrong-motion), choose the labelled threshold on it
 #    (`asmcheck eval score`, both thresholds side by side), judge the suite again at that threshold.
-# Seeds and operators (2000-4999) are none that made the shipped models (operators 0-11) or the demo (30-38).
+# Seeds and operators (2000-2999, 4000-4999, 9000-9999) are none that made or calibrated the shipped models (operators 0-11,
+# 3000-3999, 8000-8999) or the demo (30-38).
 # Results: WORKDIR/verdicts-good-repetitions.txt, WORKDIR/score.txt, WORKDIR/verdicts-labelled.txt.
 set -euo pipefail
 WORK=${1:?usage: verdict_suite.sh WORKDIR}
@@ -26,7 +27,7 @@ analyze() { "$A" analyze "$@" --jobs "$JOBS" "${S[@]}" || [ $? -eq 1 ]; }
 analyze "$WORK/template-sessions"
 "$A" template add "$WORK"/template-sessions/none-00{0,1,2} --force "${S[@]}"
 
-"$A" simulate suite "$WORK/suite" --per-mode "$PER_MODE" --seed 202 --operators 3000-3999 --jobs "$JOBS"
+"$A" simulate suite "$WORK/suite" --per-mode "$PER_MODE" --seed 909 --operators 9000-9999 --jobs "$JOBS"
 analyze "$WORK/suite"
 "$A" eval verdicts --sessions "$WORK/suite" "${S[@]}" | tee "$WORK/verdicts-good-repetitions.txt"
 

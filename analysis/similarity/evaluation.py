@@ -208,7 +208,7 @@ def train_and_save(
     from analysis.similarity.model import save_model
 
     train_m, val_m = split_sequences(motions, 0.15, seed)
-    val_pairs = draw_pairs([m.action for m in val_m], min(2000, 20 * len(val_m)), np.random.default_rng(seed + 1))
+    val_pairs = draw_pairs([m.action for m in val_m], min(2000, 20 * len(val_m)), np.random.default_rng(seed + 1), config.wrong_pairs)
     result = train(train_m, val_m, config, seed, device, progress=progress, val_pairs=val_pairs, init=init)
     extra = {
         "data": list(data),

@@ -120,9 +120,18 @@ def batch_features(motions: Sequence[Motion], norm: Normalisation) -> tuple[np.n
     return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
 
 
-def draw_pairs(labels: Sequence[str], n_pairs: int, rng: np.random.Generator) -> np.ndarray:
+#: the label suffix of an action done with the wrong motion (:func:`analysis.verdict.motion_sources.load_sessions`, ``sim:N``)
+WRONG_MOTION = "-wrong-motion"
+
+
+def draw_pairs(labels: Sequence[str], n_pairs: int, rng: np.random.Generator, wrong_share: float = 0.0) -> np.ndarray:
     """``(n_pairs, 3)`` int rows ``i, j, same`` over items with these labels: half same-label pairs
     (two different items of one label), half different-label pairs, in random order.
+
+    ``wrong_share`` of the different pairs are, where the labels have any, an action against the same
+    action done with the wrong motion (``<id>`` against ``<id>-wrong-motion``): the pairs a verdict
+    decides (an action is only ever scored against its own template), which pairs of different
+    actions seldom are.
 
     Raises
     ------
@@ -141,6 +150,12 @@ def draw_pairs(labels: Sequence[str], n_pairs: int, rng: np.random.Generator) ->
     for _ in range(n_same):
         i, j = rng.choice(by[multi[rng.integers(len(multi))]], 2, replace=False)
         rows.append((i, j, 1))
+    wrong = [(lab.removesuffix(WRONG_MOTION), lab) for lab in by if lab.endswith(WRONG_MOTION) and lab.removesuffix(WRONG_MOTION) in by]
+    n_wrong = round(wrong_share * (n_pairs - n_same)) if wrong else 0
+    for _ in range(n_wrong):
+        right, bad = wrong[rng.integers(len(wrong))]
+        i, j = rng.choice(by[right]), rng.choice(by[bad])
+        rows.append((i, j, 0) if rng.random() < 0.5 else (j, i, 0))
     N = len(labels)
     while len(rows) < n_pairs:
         i, j = rng.integers(N, size=2)

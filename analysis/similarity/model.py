@@ -23,8 +23,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator, model_validator
 
 from analysis.model_checks import check_fits, read_state_dict, schema_problem, shapes
-from analysis.similarity.features import THESIS_NORMALISATION, Normalisation, batch_features, best_threshold, draw_pairs, pair_metrics, resample
-from analysis.similarity.motion_data import Motion
+from analysis.similarity.features import THESIS_NORMALISATION, Normalisation, batch_features, best_threshold, draw_pairs, fill_gaps, pair_metrics, resample
+from analysis.similarity.motion_data import Motion, add_fusion_noise
 from recorder.errors import AsmcheckError, ModelError
 from recorder.file_reading import read_json_object
 
@@ -49,6 +49,7 @@ class ModelConfig:
     lr: float = 5e-4
     augment: bool = True  # rotation about the vertical, scale and speed jitter of the training motions
     class_weight: float = 0.5  # weight of an auxiliary action-classification loss on the encoder (0: pairs only)
+    wrong_pairs: float = 0.7  # share of the different pairs that are an action against its own wrong motion (draw_pairs)
     normalisation: Normalisation = field(default_factory=Normalisation)
 
 
@@ -104,18 +105,20 @@ def build_network(config: ModelConfig, n_classes: int = 0):
 
 
 def _augment(motion: Motion, rng: np.random.Generator) -> np.ndarray:
-    """A jittered copy of a motion: rotation about the vertical (+-20 deg), scale (+-10%), speed and a trimmed start/end."""
-    j = motion.joints
+    """A jittered copy of a motion: rotation about the vertical (+-20 deg), scale (+-10%), speed and a trimmed start/end;
+    a simulated motion (:attr:`Motion.clean`) gets fresh fusion-like noise (:func:`add_fusion_noise`) after the jitter."""
+    j = motion.joints if motion.clean is None else motion.clean
     T = len(j)
     keep = rng.uniform(0.85, 1.0)
     start = int(rng.uniform(0, 1 - keep) * T)
     piece = j[start : start + max(2, int(keep * T))]
     if np.all(np.isfinite(piece), axis=(1, 2)).sum() >= 2:  # a trim must keep some fused frames (gaps are NaN)
         j = piece
-    j = resample(j, max(2, int(len(j) * rng.uniform(0.8, 1.25))))
+    j = resample(fill_gaps(j), max(2, int(len(j) * rng.uniform(0.8, 1.25))))  # gaps filled first: resampling would spread them
     a = np.radians(rng.uniform(-20, 20))
     R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-    return (j @ R.T) * rng.uniform(0.9, 1.1)
+    j = (j @ R.T) * rng.uniform(0.9, 1.1)
+    return j if motion.noise is None else add_fusion_noise(j, motion.noise, rng)
 
 
 @dataclass
@@ -190,7 +193,7 @@ def train(
     ce = torch.nn.CrossEntropyLoss()
     vx, vm = batch_features(val_motions, norm)
     if val_pairs is None:
-        val_pairs = draw_pairs([m.action for m in val_motions], min(2000, 20 * len(val_motions)), np.random.default_rng(seed + 1))
+        val_pairs = draw_pairs([m.action for m in val_motions], min(2000, 20 * len(val_motions)), np.random.default_rng(seed + 1), config.wrong_pairs)
     vpairs = val_pairs
     labels = np.array([class_of[m.action] for m in train_motions])
     clean = batch_features(train_motions, norm)
@@ -206,7 +209,7 @@ def train(
         if train_pairs is not None:
             pairs = train_pairs[rng.permutation(len(train_pairs))]
         else:
-            pairs = draw_pairs([m.action for m in train_motions], config.pairs_per_epoch, rng)
+            pairs = draw_pairs([m.action for m in train_motions], config.pairs_per_epoch, rng, config.wrong_pairs)
         net.train()
         losses = []
         for s in range(0, len(pairs), config.batch):

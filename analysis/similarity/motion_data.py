@@ -42,12 +42,19 @@ class Motion:
         Who performed it (FPHA: ``Subject_3``; sessions: the session folder name).
     source
         The file or session it came from.
+    clean
+        A simulated motion's true ``(T, 21, 3)`` joints before ``noise`` made ``joints`` (``None``
+        otherwise): training draws fresh noise on them every epoch.
+    noise
+        The fusion-like noise ``joints`` carry (:class:`SimulatedNoise`), or ``None``.
     """
 
     joints: np.ndarray
     action: str
     subject: str
     source: str
+    clean: np.ndarray | None = None
+    noise: SimulatedNoise | None = None
 
     @property
     def frames(self) -> int:
@@ -106,6 +113,13 @@ def load_fpha(root: Path, subjects: list[str] | None = None) -> list[Motion]:
     if not out:
         raise AsmcheckError(root, "no readable skeleton.txt files")
     return out
+
+
+#: where the actions step cuts an action of an analysed session, against the simulator's truth (median
+#: over 129 actions of 30 analysed sessions): it starts 0.75 s before the grasp (the hand enters the
+#: part's work area) and ends 0.05 s after the release starts (the stage change is confirmed)
+CUT_LEAD_S = 0.75
+CUT_LAG_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -196,13 +210,13 @@ def simulated_motions(
         station = Station.build(procedure, np.random.default_rng([seed, i, 2]))
         timeline = build_timeline(procedure, station, OperatorStyle.sample(i), deviation, np.random.default_rng([seed, i, 3]))
         wrong = {str(d["action"]) for d in timeline.deviations if d["mode"] == "wrong-motion"}
-        for action, _, start, end in action_windows(timeline, lead_s=0.4, lag_s=1.0):
+        for action, _, start, end in action_windows(timeline, lead_s=CUT_LEAD_S, lag_s=CUT_LAG_S):
             start = max(0.0, start + rng.uniform(-noise.cut_s, noise.cut_s))
             end = min(timeline.duration, end + rng.uniform(-noise.cut_s, noise.cut_s))
             t = np.arange(start, end, 1.0 / fps)
-            X = add_fusion_noise(hand_joints(timeline, t), noise, rng)
+            clean = hand_joints(timeline, t)
             label = f"{action}-wrong-motion" if str(action) in wrong else str(action)
-            out.append(Motion(X, label, f"sim{i:03d}", f"sim:{seed}/{i}#action{action}"))
+            out.append(Motion(add_fusion_noise(clean, noise, rng), label, f"sim{i:03d}", f"sim:{seed}/{i}#action{action}", clean, noise))
     return out
 
 

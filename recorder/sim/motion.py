@@ -372,8 +372,9 @@ def build_timeline(
 
 def action_windows(timeline: Timeline, lead_s: float, lag_s: float) -> list[tuple[int, str, float, float]]:
     """Each executed action as ``(action id, kind, start s, end s)``: from ``lead_s`` before its grasp
-    to ``lag_s`` after its release, as the analysis cuts actions (the hand at the part, until the
-    stage change is confirmed). Repeated actions (rework) give one window per execution."""
+    to ``lag_s`` after its release starts, as the analysis cuts actions (from the hand entering the
+    part's work area, until the stage change the placed part shows is confirmed). Repeated actions
+    (rework) give one window per execution."""
     out = []
     for i, seg in enumerate(timeline.segments):
         if seg.phase != "grasp":
@@ -382,7 +383,7 @@ def action_windows(timeline: Timeline, lead_s: float, lag_s: float) -> list[tupl
         if j is None:  # incomplete: never released
             continue
         start = max(0.0, float(timeline.starts[i]) - lead_s)
-        end = min(timeline.duration, float(timeline.starts[j + 1]) + lag_s)
+        end = min(timeline.duration, float(timeline.starts[j]) + lag_s)
         out.append((seg.action, seg.kind, start, end))
     return out
 

@@ -101,4 +101,4 @@ def test_shipped_similarity_model_tells_wrong_motions_apart() -> None:
     assert same.sum() >= 20 and (~same).sum() >= 10
     pos, neg = scores[same], scores[~same]
     auc = float(np.mean(pos[:, None] > neg[None, :]))
-    assert auc >= 0.75, f"ROC-AUC {auc:.3f}"  # 0.826 measured; the margin is for other CPUs' float rounding
+    assert auc >= 0.95, f"ROC-AUC {auc:.3f}"  # 0.998 measured; the margin is for other CPUs' float rounding

@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-from analysis.similarity.motion_data import Motion
+from analysis.similarity.motion_data import WRONG_MOTION, Motion
 from recorder.arrays import check_shape
 from recorder.errors import AsmcheckError
 
@@ -118,10 +118,6 @@ def batch_features(motions: Sequence[Motion], norm: Normalisation) -> tuple[np.n
     """``(N, frames, 63)`` features and ``(N, frames)`` masks of many motions."""
     pairs = [features(m.joints, norm) for m in motions]
     return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
-
-
-#: the label suffix of an action done with the wrong motion (:func:`analysis.verdict.motion_sources.load_sessions`, ``sim:N``)
-WRONG_MOTION = "-wrong-motion"
 
 
 def draw_pairs(labels: Sequence[str], n_pairs: int, rng: np.random.Generator, wrong_share: float = 0.0) -> np.ndarray:

@@ -28,6 +28,10 @@ logger = logging.getLogger(__name__)
 FPHA_TO_MEDIAPIPE = np.array([0, 1, 6, 7, 8, 2, 9, 10, 11, 3, 12, 13, 14, 4, 15, 16, 17, 5, 18, 19, 20])
 
 
+#: the label suffix of an action done with the wrong motion (:func:`analysis.verdict.motion_sources.load_sessions`, ``sim:N``)
+WRONG_MOTION = "-wrong-motion"
+
+
 @dataclass(frozen=True)
 class Motion:
     """One performance of an action.
@@ -215,7 +219,7 @@ def simulated_motions(
             end = min(timeline.duration, end + rng.uniform(-noise.cut_s, noise.cut_s))
             t = np.arange(start, end, 1.0 / fps)
             clean = hand_joints(timeline, t)
-            label = f"{action}-wrong-motion" if str(action) in wrong else str(action)
+            label = f"{action}{WRONG_MOTION}" if str(action) in wrong else str(action)
             out.append(Motion(add_fusion_noise(clean, noise, rng), label, f"sim{i:03d}", f"sim:{seed}/{i}#action{action}", clean, noise))
     return out
 

@@ -12,7 +12,7 @@ import logging
 from pathlib import Path
 
 from analysis.hands.keypoints3d import OUTPUT, read_keypoints3d
-from analysis.similarity.motion_data import Motion, fused_count, fused_span, load_fpha, scorable, simulated_motions, unfused_joints
+from analysis.similarity.motion_data import WRONG_MOTION, Motion, fused_count, fused_span, load_fpha, scorable, simulated_motions, unfused_joints
 from analysis.verdict import actions as actions_step
 from recorder.errors import AsmcheckError
 from recorder.sim.truth import wrong_motion_actions
@@ -73,6 +73,6 @@ def load_sessions(root: Path, min_frames: int = 5) -> list[Motion]:
                 never = unfused_joints(joints).tolist()
                 logger.warning("%s: action %s has %d frames with the hand (joints never fused: %s), skipped", folder, m.action, fused_count(joints), never)
                 continue
-            label = f"{m.action}-wrong-motion" if m.action in wrong else m.action
+            label = f"{m.action}{WRONG_MOTION}" if m.action in wrong else m.action
             out.append(Motion(joints, label, m.subject, m.source))
     return out

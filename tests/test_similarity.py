@@ -158,7 +158,7 @@ def test_simulated_motions_follow_the_simulator_truth() -> None:
     assert all(np.array_equal(a.joints, b.joints, equal_nan=True) for a, b in zip(motions, again))
     assert any(np.isnan(m.joints).any() for m in motions)
     assert not np.array_equal(simulated_motions(12, seed=4)[0].joints, motions[0].joints)
-    # training draws fresh fusion-like noise on the true motion every epoch; a motion without one keeps its joints' errors
+    # training draws fresh fusion-like noise on a simulated motion's true hand every epoch
     from analysis.similarity.model import _augment
 
     m = motions[0]

@@ -201,7 +201,9 @@ def _templates(out: Path, procedure: Procedure, procedure_path, roles, options: 
     shutil.rmtree(out / "template-check", ignore_errors=True)
     if not usable:
         raise AsmcheckError(
-            out, "no training recording was analysed as a correct assembly, so there is no template: train the stage models longer (--epochs) or record more"
+            out,
+            "no training recording was analysed as a correct assembly, so there is no template: train the stage models longer (--epochs), "
+            "start them from the shipped stage classifier (--weights asmcheck/models/stages/model_0.pt) or record more",
         )
     t = store_template_thresholds(add_template(usable, proc, force=True), proc)
     thresholds = None if t.thresholds is None else {a: v["threshold"] for a, v in t.thresholds["actions"].items()}

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The held-out verdict measurement (docs/analysis.md, "Measuring verdicts"), with the shipped models at default settings:
+# The held-out verdict measurement (docs/analysis.md, "Measuring verdicts"), with the shipped models and the demo's MediaPipe confidences for the rendered hand (otherwise default settings):
 #
 #   bash tools/verdict_suite.sh WORKDIR      (PER_MODE=10 JOBS=2 by default: 60 suite sessions, 3 template and 10 labelled ones)
 #

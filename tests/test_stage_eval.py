@@ -32,6 +32,25 @@ def test_summary_per_view_and_by_transition() -> None:
     assert any(line.endswith("1->2: +2 +2; 2->3: - -") for line in lines)
 
 
+def test_timeline_accuracy_on_frame_sets_that_show_a_stage() -> None:
+    from analysis.stages.evaluation import SessionEval, eval_lines, summarise
+    from recorder.sim.truth import shows_a_stage
+
+    # parts 1, 2 and 4 in place (3 skipped): stage 3 by the leading parts, but no stage of the procedure
+    np.testing.assert_array_equal(shows_a_stage(np.array([0, 1, 3, 7, 0b1011, 0b101, 2])), [True, True, True, True, False, False, False])
+    truth = np.array([1] * 4 + [2] * 4 + [3] * 4)
+    staged = np.array([True] * 8 + [False] * 4)  # the last four frame sets follow a skipped step
+    active = np.array([1] * 4 + [2] * 3 + [4] * 5)  # one frame set early, then the nearest stage where none is shown
+    ev = SessionEval(truth, np.stack([active]), active, [], [], ["kinect"], staged)
+    s = summarise([ev], 4)
+    assert s["timeline_accuracy"] == pytest.approx(7 / 12) and s["timeline_accuracy_staged"] == pytest.approx(7 / 8)
+    assert s["frame_sets"] == 12 and s["frame_sets_without_stage"] == 4
+    line = "  timeline accuracy on the 8 frame sets whose parts in place are a stage of the procedure: 0.875; 4 of 12 show none"
+    assert any(x.startswith(line) for x in eval_lines("m", s))
+    plain = summarise([SessionEval(truth, np.stack([active]), active, [], [], ["kinect"])], 4)  # no part masks: every frame set counts
+    assert plain["timeline_accuracy_staged"] == plain["timeline_accuracy"] and not any("show none" in line for line in eval_lines("m", plain))
+
+
 def test_modes_compared_over_models_and_sessions() -> None:
     from analysis.stages.evaluation import SessionEval, compare_modes, comparison_lines, recall_and_adjacent, view_confusion
 

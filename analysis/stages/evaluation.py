@@ -3,7 +3,9 @@
 Per session: every view's fixture crop at every frame set; the truth is the simulator's stage of
 the reference stream's frame. Reported: per-stage precision and recall and the confusion matrix of
 per-view predictions (for a group, read for the true stage: by ``settings.stages.combine``), the accuracy of
-each view, the stage timeline accuracy after consensus and the stability filter, and the delay of
+each view, the stage timeline accuracy after consensus and the stability filter (over every frame
+set, and over those whose workpiece shows a stage of the procedure: after a skipped step or one done
+out of order it shows none, and a model trained on correct work names the nearest), and the delay of
 each true transition (signed, frame sets from the true change to the transition's dated onset; a
 transition farther than ``DETECT_WINDOW`` is no detection, and every transition not matched to a
 true change is extra), also listed by transition, so a part that stays hidden shows as one late
@@ -25,7 +27,7 @@ from analysis.stages.models import StageModels
 from recorder.arrays import check_shape
 from recorder.config import Procedure, StageSettings
 from recorder.session import open_session
-from recorder.sim.truth import load_truth
+from recorder.sim.truth import load_truth, shows_a_stage
 
 DETECT_WINDOW = 15  # a true transition counts as detected by a transition to its stage dated within this many frame sets
 
@@ -40,6 +42,7 @@ class SessionEval:
     transitions: list[dict]
     true_changes: list[tuple[int, int]]  # (set index, new stage)
     views: list[str]  # the colour streams, in the order of ``per_view``'s rows
+    staged: np.ndarray | None = None  # (T,) bool: the workpiece shows a stage (:func:`recorder.sim.truth.shows_a_stage`); None: every frame set
 
 
 def evaluate_session(models: StageModels, session_path: Path, procedure: Procedure, settings: StageSettings) -> SessionEval:
@@ -51,11 +54,12 @@ def evaluate_session(models: StageModels, session_path: Path, procedure: Procedu
     ref = sets.reference
     T = len(sets)
     truth = truth_all["arrays"][ref]["stage"][sets.frame_index[ref].data].astype(np.int64)
+    staged = shows_a_stage(truth_all["arrays"][ref]["parts"][sets.frame_index[ref].data])
     inputs, have, chosen, views = prepare_views(session, procedure, models, sets, settings.every)
     timeline, cells = infer(models, inputs, have, chosen, T, settings)
     per_view = cells.views_over(truth)[0]  # group: read for the true stage
     changes = [(int(t), int(truth[t])) for t in np.flatnonzero(np.diff(truth)) + 1]
-    return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes, views)
+    return SessionEval(truth, per_view, timeline.active, timeline.transitions, changes, views, staged)
 
 
 def view_confusion(result: SessionEval, n_stages: int) -> np.ndarray:
@@ -156,6 +160,7 @@ def summarise(results: list[SessionEval], n_stages: int) -> dict:
         precision = np.diag(conf) / conf.sum(axis=0)
     adjacent = recall_and_adjacent(conf)[1]
     active_ok = np.concatenate([r.active == r.truth for r in results])
+    staged = np.concatenate([np.ones(len(r.truth), bool) if r.staged is None else r.staged for r in results])
     right: dict[str, list[np.ndarray]] = {}
     delays, by_transition, missed, false = [], {}, 0, 0
     for r in results:
@@ -185,6 +190,9 @@ def summarise(results: list[SessionEval], n_stages: int) -> dict:
         "adjacent_confusion": float(adjacent),
         "view_accuracy": {name: float(np.concatenate(ok).mean()) for name, ok in right.items()},
         "timeline_accuracy": float(active_ok.mean()),
+        "timeline_accuracy_staged": float(active_ok[staged].mean()) if staged.any() else float("nan"),
+        "frame_sets": len(staged),
+        "frame_sets_without_stage": int((~staged).sum()),
         "transition_delays": delays,
         "delays_by_transition": by_transition,
         "missed_transitions": missed,
@@ -214,5 +222,11 @@ def eval_lines(name: str, s: dict) -> list[str]:
         order = sorted(by, key=lambda key: [int(x) for x in key.split("->")])
         cells = (f"{key}: " + " ".join("-" if x is None else f"{x:+d}" for x in by[key]) for key in order)
         lines.append("  delay by transition (frame sets; '-' missed)  " + "; ".join(cells))
+    if s["frame_sets_without_stage"]:
+        lines.append(
+            f"  timeline accuracy on the {s['frame_sets'] - s['frame_sets_without_stage']} frame sets whose parts in place are a stage of the procedure: "
+            f"{s['timeline_accuracy_staged']:.3f}; {s['frame_sets_without_stage']} of {s['frame_sets']} show none (a step skipped or done out of order: "
+            "the truth counts the leading parts in place)"
+        )
     lines.append(f"timeline accuracy: {s['timeline_accuracy']:.3f}")
     return lines

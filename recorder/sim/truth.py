@@ -59,6 +59,15 @@ def boxes(session: str | Path, view: str) -> np.ndarray | None:
     return view_array(session, view, "bbox")
 
 
+def shows_a_stage(parts: np.ndarray) -> np.ndarray:
+    """Whether the workpiece shows one of the procedure's stages: ``(N,)`` bool of ``(N,)`` part masks
+    (bit ``i``: part ``i + 1`` in place), true where the parts in place are the first ``m`` (stage
+    ``m + 1``). After a skipped step, or a step done before the one it follows, the workpiece shows
+    none; its true stage counts the leading parts only (``recorder.sim.motion.stage_of``)."""
+    parts = np.asarray(parts).astype(np.int64)
+    return ((parts + 1) & parts) == 0
+
+
 def truth_json(session: str | Path) -> dict:
     """``ground_truth/truth.json`` as parsed.
 

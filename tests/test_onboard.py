@@ -20,6 +20,26 @@ def test_split_never_tunes_and_reports_on_one_recording():
         assert len(names) == len(set(names)) == n and len(roles["train"]) >= 3 and roles["tune"] and roles["report"]
 
 
+def test_tuned_values_without_effect_are_put_back(monkeypatch):
+    import analysis.onboard.tuning as tuning
+
+    own = tuning.current_values(load_procedure())
+    calls = []
+
+    def fake_score(caches, procedure, procedure_path, values, workers=None):  # only the detection confidence matters, lower is better
+        calls.append(dict(values))
+        return tuning.Score(1.0, 1.0 - values["keypoints.detection_confidence"]), []
+
+    monkeypatch.setattr(tuning, "score", fake_score)
+    best = {**own, "keypoints.detection_confidence": 0.2, "smoothing.window": own["smoothing.window"] + 2, "stages.n_stable": own["stages.n_stable"] + 1}
+    values, kept, tried = tuning.keep_what_matters([], load_procedure(), None, best, tuning.Score(1.0, 0.8), own, say=lambda _: None)
+    assert values == {**own, "keypoints.detection_confidence": 0.2} and kept == tuning.Score(1.0, 0.8)
+    assert [k for k, t in tried.items() if t["put_back"]] == ["smoothing.window", "stages.n_stable"]
+    with_own = pytest.approx(0.5 * (1 + 1 - own["keypoints.detection_confidence"]))
+    assert tried["keypoints.detection_confidence"] == {"tuned": 0.2, "objective_with_own": with_own, "put_back": False}
+    assert len(calls) == 3  # one score per setting the best trial changed
+
+
 def test_budget():
     assert parse_budget("30m") == 1800 and parse_budget("1h") == 3600 and parse_budget("90") == 90 and parse_budget(None) is None
     with pytest.raises(AsmcheckError, match="--budget 'soon'"):
@@ -62,6 +82,12 @@ def test_tiny_onboard_end_to_end(cli, tmp_path: Path):
     assert Path(written.settings.stages.models) == (station / "stages").resolve() and written.settings.score.model
     tuned = state["phases"]["tune"]["values"]
     assert written.settings.stages.n_stable == tuned["stages.n_stable"]
+    from analysis.onboard.tuning import current_values
+
+    own = current_values(proc)
+    for key, tried in state["phases"]["tune"]["put_back"].items():  # each setting the best trial changed: put back, or kept because it helps
+        assert tried["tuned"] == state["phases"]["tune"]["best_trial"]["values"][key]
+        assert tuned[key] == (own[key] if tried["put_back"] else tried["tuned"])
     text = (station / "report.md").read_text(encoding="utf-8")
     assert "| settings.keypoints.detection_confidence |" in text and "reporting recordings" in text
     import optuna

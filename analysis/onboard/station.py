@@ -268,6 +268,18 @@ def report_text(state: dict[str, Any], procedure_path: Path) -> str:
         *(f"| settings.{k} | {_fmt(tuned['defaults']['values'][k])} | {_fmt(tuned['values'][k])} |" for k in SPACE),
         f"| objective (tuning recordings) | {_fmt(tuned['defaults']['objective'])} | {_fmt(tuned['objective'])} |",
     ]
+    tried = tuned.get("put_back", {})
+    if tried:
+        back = [f"settings.{k} (the best trial's {_fmt(t['tuned'])})" for k, t in tried.items() if t["put_back"]]
+        kept = [f"settings.{k} ({_fmt(t['objective_with_own'])} with the procedure's own)" for k, t in tried.items() if not t["put_back"]]
+        lines += [
+            "",
+            f"Each setting the best trial (number {tuned['best_trial']['number']}, objective {_fmt(tuned['best_trial']['objective'])}) changed was put back "
+            "to the procedure's own value where that did not lower the objective: a tuned value stays only where the tuning recordings show it helps.",
+            "",
+            "- put back: " + (", ".join(back) or "none"),
+            "- kept: " + (", ".join(kept) or "none"),
+        ]
     if "report" in ph:
         r = ph["report"]
         lines += [

@@ -7,6 +7,12 @@ coverage (:mod:`analysis.onboard.measure`). The first trial is the procedure's o
 best is never worse than them on the tuning sessions; TPE (seeded) proposes the rest. The study is
 kept in SQLite (optuna's own storage), so a tuning resumes where it stopped and optuna's tools
 (``optuna-dashboard``, ``optuna.load_study``) read it.
+
+A few tuning sessions leave many settings without effect (a timeline already right with any
+``N_stable``), and the best trial then carries whatever values TPE drew for them. So each setting
+of the best trial is put back to the procedure's own value, one at a time in :data:`SPACE` order,
+wherever that does not lower the objective (:func:`keep_what_matters`): a tuned value stays only
+where the tuning sessions show it helps.
 """
 
 from __future__ import annotations
@@ -95,6 +101,34 @@ def score(
     return Score(float(np.nanmean([r["timeline_accuracy"] for r in rows])), float(np.nanmean([r["hand_coverage"] for r in rows]))), rows
 
 
+def keep_what_matters(
+    caches: Sequence[StageCache],
+    procedure: Procedure,
+    procedure_path: Path | None,
+    best: dict[str, Any],
+    best_score: Score,
+    own: dict[str, Any],
+    say: Callable[[str], None] = logger.info,
+    workers: int | None = None,
+) -> tuple[dict[str, Any], Score, dict[str, dict[str, Any]]]:
+    """``best`` with each setting put back to ``own`` (the procedure's value) where the objective on the
+    cached sessions does not drop; returns the values, their score, and per setting tried its tuned
+    value, the objective with the procedure's own, and whether it was put back."""
+    values, current, tried = dict(best), best_score, {}
+    for key in SPACE:
+        if values[key] == own[key]:
+            continue
+        candidate = {**values, key: own[key]}
+        result, _ = score(caches, procedure, procedure_path, candidate, workers)
+        back = result.objective >= current.objective
+        tried[key] = {"tuned": values[key], "objective_with_own": result.objective, "put_back": back}
+        kept = "put back to the procedure's own" if back else f"{values[key]!r} kept (objective {result.objective:.4f} with the procedure's own"
+        say(f"  settings.{key}: {kept} {own[key]!r}" + ("" if back else ")"))
+        if back:
+            values, current = candidate, result
+    return values, current, tried
+
+
 def caches_for(sessions: Sequence[Path], procedure: Procedure, procedure_path: Path | None, models: Path, workers: int | None = None) -> list[StageCache]:
     """Every session's stage-model predictions on every frame set (:func:`analysis.onboard.measure.stage_cache`)."""
     loaded = StageModels(models)
@@ -159,11 +193,17 @@ def tune(
         study.optimize(objective, n_trials=left, timeout=timeout, catch=())
     best = study.best_trial
     first = next(t for t in study.trials if t.number == 0)
+    values, kept, tried = keep_what_matters(
+        caches, procedure, procedure_path, best.user_attrs["values"], Score(best.user_attrs["timeline_accuracy"], best.user_attrs["hand_coverage"]),
+        current_values(procedure), say, workers,
+    )  # fmt: skip
     return {
-        "values": best.user_attrs["values"],
-        "objective": best.value,
-        "timeline_accuracy": best.user_attrs["timeline_accuracy"],
-        "hand_coverage": best.user_attrs["hand_coverage"],
+        "values": values,
+        "objective": kept.objective,
+        "timeline_accuracy": kept.timeline_accuracy,
+        "hand_coverage": kept.hand_coverage,
+        "best_trial": {"number": best.number, "objective": best.value, "values": best.user_attrs["values"]},
+        "put_back": tried,
         "defaults": {"objective": first.value, **first.user_attrs},
         "trials": len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]),
         "study": {"storage": str(storage.resolve()), "name": study_name},

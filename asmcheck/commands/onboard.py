@@ -82,7 +82,8 @@ def tune(
     """Tune MediaPipe's confidences, lambda, the smoothing window, N_stable, the consensus rule and the stage decimation.
 
     Scores each trial by the stage timeline accuracy against the labels and the 3D hand coverage while actions are
-    recorded; the first trial is the procedure's own settings. Prints the best as --set lines.
+    recorded; the first trial is the procedure's own settings. Each setting the best trial changed goes back to the
+    procedure's own value where that does not lower the objective. Prints the chosen values as --set lines.
     """
     from analysis.onboard.tuning import overrides
     from analysis.onboard.tuning import tune as run_tune
@@ -93,9 +94,13 @@ def tune(
     result = run_tune(sessions, proc, procedure, models, study, trials, parse_budget(budget), seed, say=typer.echo)
     d = result["defaults"]
     typer.echo(f"procedure's own: objective {d['objective']:.4f} (timeline accuracy {d['timeline_accuracy']:.4f}, hand coverage {d['hand_coverage']:.4f})")
+    b = result["best_trial"]
+    back = [k for k, t in result["put_back"].items() if t["put_back"]]
+    study_at = f"study {result['study']['name']!r} in {result['study']['storage']}"
+    typer.echo(f"best of {result['trials']} trials: number {b['number']}, objective {b['objective']:.4f}; {study_at}")
     typer.echo(
-        f"best of {result['trials']} trials: objective {result['objective']:.4f} (timeline accuracy {result['timeline_accuracy']:.4f}, "
-        f"hand coverage {result['hand_coverage']:.4f}); study {result['study']['name']!r} in {result['study']['storage']}"
+        f"chosen: objective {result['objective']:.4f} (timeline accuracy {result['timeline_accuracy']:.4f}, hand coverage {result['hand_coverage']:.4f}), "
+        f"with the procedure's own value put back for {', '.join(back) or 'no setting'} (no loss on the tuning sessions)"
     )
     for line in overrides(result["values"]):
         typer.echo(f"  --set {line}")

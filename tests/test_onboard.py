@@ -26,18 +26,23 @@ def test_tuned_values_without_effect_are_put_back(monkeypatch):
     own = tuning.current_values(load_procedure())
     calls = []
 
-    def fake_score(caches, procedure, procedure_path, values, workers=None):  # only the detection confidence matters, lower is better
-        calls.append(dict(values))
-        return tuning.Score(1.0, 1.0 - values["keypoints.detection_confidence"]), []
+    def fake_coverage(caches, procedure_path, values, workers=None):  # only the detection confidence matters, lower is better
+        calls.append("hands")
+        return [1.0 - values["keypoints.detection_confidence"]]
 
-    monkeypatch.setattr(tuning, "score", fake_score)
+    def fake_timeline(caches, procedure, values):
+        calls.append("stages")
+        return [1.0]
+
+    monkeypatch.setattr(tuning, "coverage_scores", fake_coverage)
+    monkeypatch.setattr(tuning, "timeline_scores", fake_timeline)
     best = {**own, "keypoints.detection_confidence": 0.2, "smoothing.window": own["smoothing.window"] + 2, "stages.n_stable": own["stages.n_stable"] + 1}
     values, kept, tried = tuning.keep_what_matters([], load_procedure(), None, best, tuning.Score(1.0, 0.8), own, say=lambda _: None)
     assert values == {**own, "keypoints.detection_confidence": 0.2} and kept == tuning.Score(1.0, 0.8)
     assert [k for k, t in tried.items() if t["put_back"]] == ["smoothing.window", "stages.n_stable"]
     with_own = pytest.approx(0.5 * (1 + 1 - own["keypoints.detection_confidence"]))
     assert tried["keypoints.detection_confidence"] == {"tuned": 0.2, "objective_with_own": with_own, "put_back": False}
-    assert len(calls) == 3  # one score per setting the best trial changed
+    assert calls == ["hands", "hands", "stages"]  # one score per setting the best trial changed, only the part it reads
 
 
 def test_budget():

@@ -88,17 +88,24 @@ def suggest(trial: Any) -> dict[str, Any]:
     return out
 
 
+def timeline_scores(caches: Sequence[StageCache], procedure: Procedure, values: dict[str, Any]) -> list[float]:
+    """Each cached session's stage timeline accuracy with the stage settings of ``values``."""
+    stages = stage_settings(procedure, {k.split(".")[1]: values[k] for k in STAGE_KEYS})
+    return [timeline_accuracy(cache, stages) for cache in caches]
+
+
+def coverage_scores(caches: Sequence[StageCache], procedure_path: Path | None, values: dict[str, Any], workers: int | None = None) -> list[float]:
+    """Each cached session's 3D hand coverage with the hand settings of ``values`` (the hand steps run again)."""
+    return [hand_coverage(cache.session, procedure_path, overrides(values, HAND_KEYS), workers) for cache in caches]
+
+
 def score(
     caches: Sequence[StageCache], procedure: Procedure, procedure_path: Path | None, values: dict[str, Any], workers: int | None = None
 ) -> tuple[Score, list[dict]]:
     """``values`` scored on the cached sessions: the means, and each session's figures."""
-    stages = stage_settings(procedure, {k.split(".")[1]: values[k] for k in STAGE_KEYS})
-    rows = []
-    for cache in caches:
-        acc = timeline_accuracy(cache, stages)
-        cov = hand_coverage(cache.session, procedure_path, overrides(values, HAND_KEYS), workers)
-        rows.append({"session": str(cache.session), "timeline_accuracy": acc, "hand_coverage": cov})
-    return Score(float(np.nanmean([r["timeline_accuracy"] for r in rows])), float(np.nanmean([r["hand_coverage"] for r in rows]))), rows
+    acc, cov = timeline_scores(caches, procedure, values), coverage_scores(caches, procedure_path, values, workers)
+    rows = [{"session": str(c.session), "timeline_accuracy": a, "hand_coverage": h} for c, a, h in zip(caches, acc, cov, strict=True)]
+    return Score(float(np.nanmean(acc)), float(np.nanmean(cov))), rows
 
 
 def keep_what_matters(
@@ -119,7 +126,10 @@ def keep_what_matters(
         if values[key] == own[key]:
             continue
         candidate = {**values, key: own[key]}
-        result, _ = score(caches, procedure, procedure_path, candidate, workers)
+        if key in STAGE_KEYS:  # the hand steps do not read it: only the timeline is scored again
+            result = Score(float(np.nanmean(timeline_scores(caches, procedure, candidate))), current.hand_coverage)
+        else:  # a hand setting: the stage timeline stays
+            result = Score(current.timeline_accuracy, float(np.nanmean(coverage_scores(caches, procedure_path, candidate, workers))))
         back = result.objective >= current.objective
         tried[key] = {"tuned": values[key], "objective_with_own": result.objective, "put_back": back}
         kept = "put back to the procedure's own" if back else f"{values[key]!r} kept (objective {result.objective:.4f} with the procedure's own"

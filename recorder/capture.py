@@ -416,7 +416,7 @@ class Recorder:
                             self.guide.handle(trigger)
             if self.guide is not None and self.guide.done and opts.stop_when_complete:
                 completed_at = completed_at or now
-                if now - completed_at >= 1.0:
+                if now - completed_at >= opts.stop_delay_s:
                     self.stop("assembly complete")
                     break
             if now >= next_disk:

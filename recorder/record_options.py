@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 
 from recorder.errors import AsmcheckError
 
+#: how long a guided recording goes on after "Assembly complete" (s); see :attr:`RecordOptions.stop_delay_s`
+STOP_DELAY_S = 3.0
+
 
 class RecorderError(AsmcheckError):
     """Recording cannot start (no disk space, sources that do not match the rig)."""
@@ -35,7 +38,12 @@ class RecordOptions:
     tap_fps
         How often observers (live view, live analysis, calibration capture) get the newest frame set.
     stop_when_complete
-        With guidance, stop 1 s after "Assembly complete".
+        With guidance, stop :attr:`stop_delay_s` after "Assembly complete".
+    stop_delay_s
+        How long a guided recording goes on after "Assembly complete". The analysis takes a stage
+        only after ``settings.stages.n_stable`` frame sets that show it (1 s at the default 10 and
+        10 frame sets a second), and a small last part shows only once the hand has left it; a
+        recording that stops sooner ends, for the analysis, with its last action never completed.
     wait_for_start
         Open the devices, then wait for the operator's start key (``"next"`` on
         :attr:`~recorder.capture.Recorder.commands`) before the session is created; a stop before it writes nothing.
@@ -59,6 +67,7 @@ class RecordOptions:
     disk_check_s: float = 1.0
     tap_fps: float = 5.0
     stop_when_complete: bool = True
+    stop_delay_s: float = STOP_DELAY_S
     wait_for_start: bool = False
     station: str = ""
     mode: str = "assembly"
@@ -70,9 +79,9 @@ class RecordOptions:
             raise RecorderError(None, f"every: expected positive frame steps, got {dict(self.every)}")
         if self.duration_s is not None and self.duration_s <= 0:
             raise RecorderError(None, f"--duration {self.duration_s:g}: expected a positive number of seconds")
-        for name in ("segment_s", "queue_s", "read_timeout_s", "stall_s", "disk_check_s", "tap_fps"):
+        for name in ("segment_s", "queue_s", "read_timeout_s", "stall_s", "disk_check_s", "tap_fps", "stop_delay_s"):
             if getattr(self, name) <= 0:
                 raise RecorderError(None, f"{name} must be positive, got {getattr(self, name)}")
 
 
-__all__ = ["RecordOptions", "RecorderError"]
+__all__ = ["STOP_DELAY_S", "RecordOptions", "RecorderError"]

@@ -285,7 +285,7 @@ def test_disk_filling_up_stops_cleanly(tmp_path: Path, cli) -> None:
 def test_keys_drive_the_prompts(tmp_path: Path) -> None:
     cv = make_cv2({0: WebcamDevice()})
     proc = load_procedure()
-    rec = Recorder(tmp_path / "g", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), proc, quick(), guide=True)
+    rec = Recorder(tmp_path / "g", [WebcamSource("left", 0, 96, 64, cv=cv)], small_rig(), proc, quick(stop_delay_s=0.6), guide=True)
 
     def operator() -> None:
         for _ in range(2 * len(proc.actions)):
@@ -298,6 +298,10 @@ def test_keys_drive_the_prompts(tmp_path: Path) -> None:
     assert prompts[0] == proc.actions[0].prompt and prompts[1] == RECORDING_INITIATED and prompts[-1] == ASSEMBLY_COMPLETE
     assert len(prompts) == 2 * len(proc.actions) + 1
     assert json.loads((tmp_path / "g" / "session.json").read_text())["stop_reason"] == "assembly complete"
+    log = events(tmp_path / "g")
+    complete = next(e["host_time_ns"] for e in log if e.get("text") == ASSEMBLY_COMPLETE)
+    stop = next(e["host_time_ns"] for e in log if e["kind"] == "stop")
+    assert 0.6 <= (stop - complete) / 1e9 < 1.5  # recorded on for stop_delay_s, so the analysis sees the finished workpiece
     assert [e["stage"] for e in events(tmp_path / "g") if e["kind"] == "prompt" and "stage" in e] == [2, 3, 4, 5, 6]
     derived = (tmp_path / "g" / "stage_labels.derived.csv").read_text(encoding="utf-8")  # from the confirmations
     assert derived.startswith("# derived from the operator's confirmations") and "start_s,end_s,stage" in derived

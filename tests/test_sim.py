@@ -195,6 +195,25 @@ def test_rework(sessions) -> None:
     assert any(c["stage"] == k for c in truth["stage_changes"][k + 1 :])
 
 
+def test_a_guided_session_ends_when_the_recorder_would_stop() -> None:
+    """The recorder stops STOP_DELAY_S after "Assembly complete"; a simulated session records as long, so the last stage shows."""
+    from recorder.config import load_procedure
+    from recorder.guidance import ASSEMBLY_COMPLETE
+    from recorder.record_options import STOP_DELAY_S
+    from recorder.sim.guided import guided_prompts
+
+    procedure = load_procedure()
+    for mode in ("none", "rework", "skip-stage"):
+        sim = build_simulation(SimOptions(seed=3, deviation=mode, **TINY), procedure)
+        done = [t for t, text, _ in guided_prompts(procedure, sim.timeline, np.random.default_rng([3, 9])) if text == ASSEMBLY_COMPLETE]
+        if mode == "skip-stage":  # one confirmation short: never complete, so it ends with the operator's work
+            assert not done and sim.timeline.segments[-1].duration <= 0.6  # the operator's own rest, nothing added
+        else:
+            assert sim.timeline.duration == pytest.approx(done[0] + STOP_DELAY_S)
+    fixed = build_simulation(SimOptions(seed=3, duration_s=40.0, **TINY), procedure)
+    assert fixed.timeline.duration == pytest.approx(40.0)  # --duration wins
+
+
 def test_bad_options_are_user_errors(tmp_path) -> None:
     from recorder.errors import AsmcheckError
 

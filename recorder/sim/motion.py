@@ -370,6 +370,14 @@ def build_timeline(
     return timeline
 
 
+def idle_until(timeline: Timeline, duration_s: float) -> Timeline:
+    """The same session with the operator resting at the end until ``duration_s`` (seconds); unchanged if it lasts that long already."""
+    if timeline.duration >= duration_s:
+        return timeline
+    segs = [*timeline.segments, _idle(timeline.style, duration_s - timeline.duration)]
+    return Timeline(timeline.station, timeline.style, segs, timeline.grip_local, timeline.deviations)
+
+
 def action_windows(timeline: Timeline, lead_s: float, lag_s: float) -> list[tuple[int, str, float, float]]:
     """Each executed action as ``(action id, kind, start s, end s)``: from ``lead_s`` before its grasp
     to ``lag_s`` after its release starts, as the analysis cuts actions (from the hand entering the

@@ -26,14 +26,16 @@ import numpy as np
 
 from recorder.config import Procedure, load_procedure
 from recorder.errors import AsmcheckError
+from recorder.guidance import ASSEMBLY_COMPLETE
 from recorder.guided_labels import write_derived_labels
 from recorder.projection import project
+from recorder.record_options import STOP_DELAY_S
 from recorder.rig import Camera, Rig, default_rig, scaled_rig
 from recorder.session import SESSION_SCHEMA_VERSION, default_streams, ensure_new_session_dir
 from recorder.session_writer import SessionWriter
 from recorder.sim.guided import guided_prompts
 from recorder.sim.hand import hand_primitives
-from recorder.sim.motion import DEVIATIONS, OperatorStyle, Timeline, build_timeline, stage_of
+from recorder.sim.motion import DEVIATIONS, OperatorStyle, Timeline, build_timeline, idle_until, stage_of
 from recorder.sim.raycast import F32, Layer, ViewRenderer
 from recorder.sim.scene import Station
 from recorder.sim.truth import ARRAYS, array_path, truth_dir, truth_path
@@ -241,6 +243,13 @@ class Simulation:
         return (host_time_ns - self.start_ns) / NS
 
 
+def _stop_time_s(procedure: Procedure, timeline: Timeline, seed: int) -> float:
+    """When the recorder stops this session (s): :data:`~recorder.record_options.STOP_DELAY_S` after "Assembly complete",
+    as a guided recording does (:class:`~recorder.record_options.RecordOptions`); the timeline's end where the guidance never completes."""
+    done = [t for t, text, _ in guided_prompts(procedure, timeline, np.random.default_rng([seed, 9])) if text == ASSEMBLY_COMPLETE]
+    return done[0] + STOP_DELAY_S if done else timeline.duration
+
+
 def build_simulation(options: SimOptions, procedure: Procedure | None = None, rig: Rig | None = None) -> Simulation:
     """Plan a simulated session (scene, operator, motion, capture times) from its options."""
     procedure = load_procedure() if procedure is None else procedure
@@ -253,6 +262,8 @@ def build_simulation(options: SimOptions, procedure: Procedure | None = None, ri
         timeline = build_timeline(procedure, station, style, options.deviation, np.random.default_rng([options.seed, 3]), options.duration_s)
     except ValueError as exc:
         raise AsmcheckError(None, str(exc)) from None
+    if options.duration_s is None:
+        timeline = idle_until(timeline, _stop_time_s(procedure, timeline, options.seed))
     n_frames = int(np.floor(timeline.duration * options.fps))
     start_ns = 10**12 + options.seed * 7_919_000
     timing_rng = np.random.default_rng([options.seed, 4])

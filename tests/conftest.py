@@ -184,6 +184,9 @@ def session_dir(tmp_path: Path) -> Path:
 
 SCHEMA1 = REPO / "tests" / "data" / "schema1_session"  # written by the simulator of the code before depth had its own camera (tests/data/README.md)
 DETECTION = "settings.keypoints.detection_confidence=0.5"  # the simulator's rendered hands are found at 0.5
+# for tests of the template's bookkeeping on actions cut at fixed frame sets, wherever the hand was found;
+# the hand-share rule itself: tests/test_templates.py::test_an_action_with_too_little_hand_is_refused
+ANY_HAND_SHARE = "settings.score.min_hand_share=0"
 
 
 @pytest.fixture(scope="session")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DETECTION, REPO, damage_segment, needs_hand_model, run_main, write_actions
+from conftest import ANY_HAND_SHARE, DETECTION, REPO, damage_segment, needs_hand_model, run_main, write_actions
 
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.stages.step import read_stages
@@ -243,7 +243,7 @@ def test_the_review_reads_at_a_glance(analysed: Path, tmp_path: Path) -> None:
     from review.skeleton import CHAINS, FINGER_COLOURS
     from review.template_ghost import place_at_start
 
-    proc = load_procedure(overrides=[f'templates.dir="{tmp_path / "templates"}"'])
+    proc = load_procedure(overrides=[f'templates.dir="{tmp_path / "templates"}"', ANY_HAND_SHARE])
     template_session, session = tmp_path / "template", tmp_path / "session"
     shutil.copytree(analysed, template_session)
     shutil.copytree(analysed, session)
@@ -371,7 +371,7 @@ def test_review_keeps_the_settings_and_template_it_was_analysed_with(analysed: P
     T = len(read_keypoints3d(analysed / "analysis" / "keypoints3d.parquet")["X"])
     write_actions(template_session, [0, 20, 40, 60, 80, T - 1])
     write_actions(session, [5, 30, 45, 70, 90, T - 3])
-    add_template([template_session], load_procedure(overrides=[templates]))
+    add_template([template_session], load_procedure(overrides=[templates, ANY_HAND_SHARE]))
     (outcome,) = run_pipeline(session, steps=(STEP,), overrides=[templates, "settings.review.depth_every=0"])
     assert outcome.status == "ran" and any("template hand" in line for line in outcome.lines), outcome.lines
     recorded = load_procedure(session / "analysis" / ANALYSED_PROCEDURE)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import needs_hand_model, write_actions
+from conftest import ANY_HAND_SHARE, needs_hand_model, write_actions
 
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.verdict.templates import add_template, load_template
@@ -21,7 +21,7 @@ from recorder.errors import AsmcheckError
 def test_a_correct_assembly_becomes_the_template(analysed_session, tmp_path: Path) -> None:
     session = tmp_path / "s"
     shutil.copytree(analysed_session.path, session)
-    proc = load_procedure(overrides=[f'templates.dir="{tmp_path / "templates"}"'])
+    proc = load_procedure(overrides=[f'templates.dir="{tmp_path / "templates"}"', ANY_HAND_SHARE])
     X = read_keypoints3d(session / "analysis" / "keypoints3d.parquet")["X"]
     T = len(X)
     actions_json = session.resolve() / "analysis" / "actions.json"

@@ -78,9 +78,8 @@ def record(
     Start: with guidance at a terminal the cameras open first (a missing one is an error before
     anything is written) and Enter starts the recording; otherwise it starts at once. Stop: Ctrl-C,
     SIGTERM, q + Enter, --duration, or 3 s after "Assembly complete" (so the analysis sees the
-    finished workpiece). With guidance and without --live, Enter
-    moves the prompts on. Every way of stopping finalises the session; `asmcheck info SESSION`
-    then shows its frame, drop and miss counts. Exit code 0 when the session is complete, 1 when not.
+    finished workpiece). With guidance and without --live, Enter moves the prompts on. Every way of
+    stopping finalises the session; `asmcheck info SESSION` then shows its frame, drop and miss counts. Exit code 0 when the session is complete, 1 when not.
     """
     from recorder.capture import Recorder
     from recorder.config import load_procedure

@@ -243,10 +243,15 @@ class Simulation:
         return (host_time_ns - self.start_ns) / NS
 
 
+def _prompts(procedure: Procedure, timeline: Timeline, seed: int) -> list[tuple[float, str, dict]]:
+    """The guidance's prompts of the session (:func:`~recorder.sim.guided.guided_prompts`), the same for every call."""
+    return guided_prompts(procedure, timeline, np.random.default_rng([seed, 9]))
+
+
 def _stop_time_s(procedure: Procedure, timeline: Timeline, seed: int) -> float:
     """When the recorder stops this session (s): :data:`~recorder.record_options.STOP_DELAY_S` after "Assembly complete",
     as a guided recording does (:class:`~recorder.record_options.RecordOptions`); the timeline's end where the guidance never completes."""
-    done = [t for t, text, _ in guided_prompts(procedure, timeline, np.random.default_rng([seed, 9])) if text == ASSEMBLY_COMPLETE]
+    done = [t for t, text, _ in _prompts(procedure, timeline, seed) if text == ASSEMBLY_COMPLETE]
     return done[0] + STOP_DELAY_S if done else timeline.duration
 
 
@@ -384,7 +389,7 @@ def simulate_session(
             rows["action"].append(view.action)
             if progress is not None:
                 progress(done + 1, len(order))
-        for t_s, text, data in guided_prompts(procedure, timeline, np.random.default_rng([options.seed, 9])):
+        for t_s, text, data in _prompts(procedure, timeline, options.seed):
             writer.event("prompt", host_time_ns=start_ns + round(t_s * NS), text=text, **data)
     except BaseException:
         writer.close("aborted")

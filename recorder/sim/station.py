@@ -244,12 +244,12 @@ class Simulation:
 
 
 def _prompts(procedure: Procedure, timeline: Timeline, seed: int) -> list[tuple[float, str, dict]]:
-    """The guidance's prompts of the session (:func:`~recorder.sim.guided.guided_prompts`), the same for every call."""
+    """The guidance's prompts of the simulated recording (:func:`~recorder.sim.guided.guided_prompts`), the same for every call."""
     return guided_prompts(procedure, timeline, np.random.default_rng([seed, 9]))
 
 
 def _stop_time_s(procedure: Procedure, timeline: Timeline, seed: int) -> float:
-    """When the recorder stops this session (s): :data:`~recorder.record_options.STOP_DELAY_S` after "Assembly complete",
+    """When the recorder would stop the simulated recording (s): :data:`~recorder.record_options.STOP_DELAY_S` after "Assembly complete",
     as a guided recording does (:class:`~recorder.record_options.RecordOptions`); the timeline's end where the guidance never completes."""
     done = [t for t, text, _ in _prompts(procedure, timeline, seed) if text == ASSEMBLY_COMPLETE]
     return done[0] + STOP_DELAY_S if done else timeline.duration

@@ -231,3 +231,25 @@ def test_a_frame_with_most_joints_fused_has_the_hand() -> None:
     assert fused_count(X) == 7 and len(fused_span(X)) == 8 and scorable(X)
     X[2:, 20] = np.nan  # the little fingertip never fused
     assert fused_count(X) == 7 and unfused_joints(X).tolist() == [20] and not scorable(X)
+
+
+def test_two_motions_are_compared_over_the_time_both_have_the_hand() -> None:
+    """A hand first seen halfway through its action is cut against the second half of a fully seen
+    repetition, each in its own time; a gap in one is blanked in the other too; motions that share
+    no such time give empty cuts."""
+    from analysis.similarity.motion_data import common_spans, hand_frames
+
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(20, 21, 3)), rng.normal(size=(40, 21, 3))
+    a[:10] = np.nan  # seen from share 0.5 of its action
+    b[36:] = np.nan  # seen up to share 0.9
+    b[28:32] = np.nan  # and not at shares 0.7 to 0.8
+    ca, cb, shared = common_spans(a, b)
+    assert shared == pytest.approx(0.3)  # shares 0.5-0.7 and 0.8-0.9
+    np.testing.assert_array_equal(hand_frames(ca), [True] * 4 + [False] * 2 + [True] * 2)  # a[10:18], its frames 14-15 blanked
+    np.testing.assert_array_equal(ca[:4], a[10:14])
+    np.testing.assert_array_equal(hand_frames(cb), [True] * 8 + [False] * 4 + [True] * 4)  # b[20:36]
+    np.testing.assert_array_equal(cb[:8], b[20:28])
+    b[16:] = np.nan  # now seen up to share 0.4 only
+    ca, cb, shared = common_spans(a, b)
+    assert shared == 0.0 and len(ca) == 0 and len(cb) == 0

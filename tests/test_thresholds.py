@@ -21,6 +21,8 @@ def test_leave_one_out_combines_the_other_repetitions() -> None:
     m = np.array([[np.nan, 0.9, 0.5], [0.8, np.nan, 0.2], [0.4, 0.6, np.nan]])
     np.testing.assert_allclose(leave_one_out(m, "median"), [0.7, 0.5, 0.5])
     np.testing.assert_allclose(leave_one_out(m, "max"), [0.9, 0.8, 0.6])
+    m[0, 1] = m[0, 2] = m[1, 0] = np.nan  # repetition 0 shares too little time with the others
+    np.testing.assert_allclose(leave_one_out(m, "median"), [0.2, 0.5])
 
 
 @pytest.mark.parametrize(("k", "rate"), [(3, 0.01), (3, 0.05), (8, 0.01)])

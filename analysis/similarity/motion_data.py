@@ -246,6 +246,40 @@ def fused_span(joints: np.ndarray) -> np.ndarray:
     return joints[full[0] : full[-1] + 1] if len(full) else joints[:0]
 
 
+def fused_time_share(joints: np.ndarray) -> tuple[float, float]:
+    """Where ``(T, 21, 3)`` joints have the hand (:func:`hand_frames`), as shares of their time:
+    ``(first frame / T, (last frame + 1) / T)``; ``(0.0, 0.0)`` when no frame has it."""
+    full = np.flatnonzero(hand_frames(joints))
+    return (full[0] / len(joints), (full[-1] + 1) / len(joints)) if len(full) else (0.0, 0.0)
+
+
+def common_spans(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Two motions of one action, each kept only at the times of the action where both have the hand.
+
+    ``a`` ``(Ta, 21, 3)`` and ``b`` ``(Tb, 21, 3)`` cover the action's whole frame-set range (NaN
+    where not fused), each in its own time: the action's start is share 0 of it, its end share 1.
+    A frame of one is blanked (NaN) where the other has no hand (:func:`hand_frames`) at the same
+    share of the action, and each is then cut to its first and last frame with the hand
+    (:func:`fused_span`). So a motion whose reach was not seen is compared with the rest of the
+    other, not with its whole, and a gap in either is interpolated the same way in both. Returns the
+    two cuts and the share of the action's time where both have the hand (0: none; the cuts are then
+    empty).
+    """
+
+    def other_has_hand(x: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """``(len(x),)``: whether ``other`` has the hand at the share of the action at each frame's middle."""
+        at = np.minimum(((np.arange(len(x)) + 0.5) / len(x) * len(other)).astype(int), len(other) - 1)
+        return hand_frames(other)[at]
+
+    if not len(a) or not len(b):
+        return a[:0], b[:0], 0.0
+    both_a, both_b = hand_frames(a) & other_has_hand(a, b), hand_frames(b) & other_has_hand(b, a)
+    if not both_a.any() or not both_b.any():
+        return a[:0], b[:0], 0.0
+    a, b = np.where(both_a[:, None, None], a, np.nan), np.where(both_b[:, None, None], b, np.nan)
+    return fused_span(a), fused_span(b), float(both_a.mean())
+
+
 def fused_count(joints: np.ndarray) -> int:
     """Frames of ``(T, 21, 3)`` joints with the hand (:func:`hand_frames`)."""
     return int(hand_frames(joints).sum())

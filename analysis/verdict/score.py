@@ -1,10 +1,14 @@
 """Score step: each action's similarity to the standard template (thesis 3.3), against its threshold.
 
 For every action of ``analysis/actions.json`` the right hand's 3D keypoints over the action's frame
-sets (from the first to the last with a fused hand; frame sets between without one are
-interpolated by the model's normalisation, which resamples the motion to a fixed length) are
-compared by the Siamese model (``settings.score.model``) with every repetition of the template's
-action; the action's similarity is their median or best (``settings.score.combine``). It passes
+sets are compared by the Siamese model (``settings.score.model``) with every repetition of the
+template's action, each pair over the share of the action's time where both have a fused hand
+(:func:`~analysis.similarity.motion_data.common_spans`: a hand first seen halfway through its
+action is compared with the second half of each repetition, not with the whole; frame sets between
+without one are interpolated by the model's normalisation, which resamples the motion to a fixed
+length). A repetition that shares less than ``settings.score.min_hand_share`` of the action's time
+with the action is left out. The action's similarity is the median or best over the repetitions
+(``settings.score.combine``). It passes
 when it reaches the action's threshold: ``settings.score.threshold`` where set (one threshold for
 every action, e.g. from labelled sessions), else the action's threshold from the template's good
 repetitions (:mod:`analysis.verdict.thresholds`), stored with the template and recomputed here
@@ -27,7 +31,7 @@ import numpy as np
 from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline.context import StepContext, read_output_json
-from analysis.similarity.motion_data import Motion, fused_count, fused_span, scorable, unfused_joints
+from analysis.similarity.motion_data import Motion, common_spans, fused_count, fused_span, scorable, unfused_joints
 from analysis.verdict import actions as actions_step
 from analysis.verdict.templates import Template, load_template, store_thresholds
 from analysis.verdict.thresholds import ActionThreshold, combine, from_record, matches, template_thresholds
@@ -41,12 +45,24 @@ OUTPUT = "scores.json"
 
 
 def action_motion(X: np.ndarray, start: int, end: int) -> tuple[np.ndarray, float]:
-    """One action's hand: ``(F, 21, 3)`` metres from its first to its last frame set with a fused
-    hand (frame sets between without one stay NaN: :func:`~analysis.similarity.motion_data.fused_span`), and the
-    share of the action's frame sets with a fused hand (:func:`~analysis.similarity.motion_data.hand_frames`:
-    most of its joints fused)."""
+    """One action's hand: ``(F, 21, 3)`` metres over its frame sets (NaN where not fused), and the
+    share of them with a fused hand (:func:`~analysis.similarity.motion_data.hand_frames`: most of
+    its joints fused)."""
     seg = X[start : end + 1]
-    return fused_span(seg), fused_count(seg) / len(seg) if len(seg) else 0.0
+    return seg, fused_count(seg) / len(seg) if len(seg) else 0.0
+
+
+def comparable_pairs(joints: np.ndarray, repetitions: list[np.ndarray], min_share: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """An action's ``(F, 21, 3)`` hand against each ``(F_r, 21, 3)`` repetition of its template action
+    (both over the action's whole frame-set range), each pair cut to the time both have the hand
+    (:func:`~analysis.similarity.motion_data.common_spans`); pairs sharing less than ``min_share`` of
+    the action's time, or with too little hand data in a cut, left out."""
+    out = []
+    for rep in repetitions:
+        a, b, shared = common_spans(joints, rep)
+        if shared >= min_share and scorable(a) and scorable(b):
+            out.append((a, b))
+    return out
 
 
 def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Template, model: Any, thresholds: Mapping[int, ActionThreshold]) -> list[dict]:
@@ -84,7 +100,8 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
         joints, share = action_motion(X, act["start_set"], act["end_set"])
         row["hand_share"] = round(share, 3)
         never = unfused_joints(joints)
-        refs = [r for r in (fused_span(j) for j in template.action_joints(aid)) if scorable(r)]
+        refs = [r for r in template.action_joints(aid) if scorable(fused_span(r))]
+        compared = comparable_pairs(joints, refs, settings.min_hand_share)
         if not refs or th is None:
             row.update(
                 scored=False, similarity=None, per_repetition=[], passed=False, reason=f"not scored: the template has no usable hand data for action {aid}"
@@ -99,12 +116,16 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
                 scored=False, similarity=None, per_repetition=[], passed=False,
                 reason=f"not scored: joint {', '.join(map(str, never))} of the hand was fused in none of the action's frame sets",
             )  # fmt: skip
+        elif not compared:
+            row.update(
+                scored=False, similarity=None, per_repetition=[], passed=False,
+                reason=f"not scored: the hand was fused at no time that a template repetition shares for {settings.min_hand_share:.0%} of the action",
+            )  # fmt: skip
         else:
-            first = len(motions)
-            motions.append(Motion(joints, str(aid), "session", "session"))
-            motions += [Motion(r, str(aid), "template", str(template.folder)) for r in refs]
-            jobs.append((len(rows), list(range(len(pairs), len(pairs) + len(refs)))))
-            pairs += [(first, first + 1 + i) for i in range(len(refs))]
+            jobs.append((len(rows), list(range(len(pairs), len(pairs) + len(compared)))))
+            for a, b in compared:
+                pairs.append((len(motions), len(motions) + 1))
+                motions += [Motion(a, str(aid), "session", "session"), Motion(b, str(aid), "template", str(template.folder))]
         rows.append(row)
     if jobs:
         sims = np.asarray(model.score(motions, np.array(pairs)), float)

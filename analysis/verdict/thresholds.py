@@ -24,10 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from analysis.similarity.motion_data import Motion, fused_span, scorable
+from analysis.similarity.motion_data import Motion, common_spans, fused_span, scorable
 from analysis.verdict.templates import Template
 from recorder.config import ScoreSettings
 
+#: how the stored leave-one-out similarities paired the repetitions: thresholds stored otherwise (by
+#: earlier versions, over each repetition's whole fused span) are computed again
+PAIRING = "common time with the hand"
 EPS = 1e-6  # similarities are clipped to [EPS, 1 - EPS] before the logit (a float32 sigmoid saturates)
 
 
@@ -60,10 +63,11 @@ def combine(similarities: np.ndarray, how: str, axis: int = -1) -> np.ndarray:
 
 def leave_one_out(matrix: np.ndarray, how: str) -> np.ndarray:
     """``(k, k)`` similarities of k repetitions to each other (row i: repetition i against each column;
-    the diagonal is not read) -> ``(k,)``: each repetition against the other k - 1, combined by ``how``."""
+    the diagonal is not read; NaN: a pair not compared) -> ``(k',)``: each repetition against the
+    others it was compared with, combined by ``how``; a repetition compared with none is left out."""
     k = len(matrix)
-    off = ~np.eye(k, dtype=bool)
-    return combine(np.asarray(matrix, float)[off].reshape(k, k - 1), how, axis=1)
+    rows = np.asarray(matrix, float)[~np.eye(k, dtype=bool)].reshape(k, k - 1)
+    return np.array([float(combine(r[np.isfinite(r)], how)) for r in rows if np.isfinite(r).any()])
 
 
 def loo_thresholds(loo: Mapping[int, np.ndarray], rate: float, floor: float) -> dict[int, ActionThreshold]:
@@ -96,18 +100,26 @@ def loo_thresholds(loo: Mapping[int, np.ndarray], rate: float, floor: float) -> 
     return out
 
 
-def repetition_matrices(template: Template, model: Any) -> dict[int, np.ndarray]:
+def repetition_matrices(template: Template, model: Any, min_share: float) -> dict[int, np.ndarray]:
     """Per action, the ``(k, k)`` similarities of the template's repetitions to each other (diagonal NaN),
-    by ``model`` (``.score(motions, pairs)``); each repetition's hand from its first to its last fused frame set."""
+    by ``model`` (``.score(motions, pairs)``); each pair over the share of the action's time where both
+    have the hand (:func:`~analysis.similarity.motion_data.common_spans`), as a new action is scored;
+    a pair sharing less than ``min_share`` of it stays NaN."""
     out = {}
     for action in sorted({a for r in template.repetitions for a in r.joints}):
-        reps = [fused_span(j) for j in template.action_joints(action)]
-        reps = [j for j in reps if scorable(j)]
+        reps = [j for j in template.action_joints(action) if scorable(fused_span(j))]
         k = len(reps)
         m = np.full((k, k), np.nan)
-        if k >= 2:
-            idx = np.array([(i, j) for i in range(k) for j in range(k) if i != j])
-            m[idx[:, 0], idx[:, 1]] = model.score([Motion(j, str(action), "template", str(template.folder)) for j in reps], idx)
+        motions, idx = [], []
+        for i in range(k):
+            for j in range(k):
+                a, b, shared = common_spans(reps[i], reps[j]) if i != j else (None, None, 0.0)
+                if shared >= min_share and scorable(a) and scorable(b):
+                    idx.append((i, j, len(motions)))
+                    motions += [Motion(a, str(action), "template", str(template.folder)), Motion(b, str(action), "template", str(template.folder))]
+        if idx:
+            at = np.array(idx)
+            m[at[:, 0], at[:, 1]] = model.score(motions, np.stack([at[:, 2], at[:, 2] + 1], axis=1))
         out[action] = m
     return out
 
@@ -117,23 +129,27 @@ def template_thresholds(template: Template, model: Any, settings: ScoreSettings,
 
     ``model_id`` names the model (``folder``, ``fingerprint``) and its calibrated threshold (``floor``):
     stored thresholds are used only with the model they were computed with (:func:`matches`)."""
-    mats = repetition_matrices(template, model)
+    mats = repetition_matrices(template, model, settings.min_hand_share)
     loo = {a: leave_one_out(m, settings.combine) if len(m) >= 2 else np.zeros(0) for a, m in mats.items()}
     ths = loo_thresholds(loo, settings.false_alarm_rate, model_id["floor"])
     return {
         **model_id,
         "false_alarm_rate": settings.false_alarm_rate,
         "combine": settings.combine,
+        "min_hand_share": settings.min_hand_share,
+        "pairing": PAIRING,
         "repetitions": len(template.repetitions),
         "actions": {str(a): t.to_json() for a, t in ths.items()},
     }
 
 
 def matches(stored: dict | None, settings: ScoreSettings, model_id: dict) -> bool:
-    """Whether stored thresholds were computed with this model, false-alarm rate and combination."""
+    """Whether stored thresholds were computed with this model, false-alarm rate, combination, hand
+    share and pairing (:data:`PAIRING`)."""
     if not stored:
         return False
     same = stored.get("fingerprint") == model_id["fingerprint"] and stored.get("floor") == model_id.get("floor")
+    same = same and stored.get("pairing") == PAIRING and stored.get("min_hand_share") == settings.min_hand_share
     return same and stored.get("false_alarm_rate") == settings.false_alarm_rate and stored.get("combine") == settings.combine
 
 

@@ -280,6 +280,13 @@ def common_spans(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     return fused_span(a), fused_span(b), float(both_a.mean())
 
 
+def comparable_cuts(a: np.ndarray, b: np.ndarray, min_share: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`common_spans` of two motions of one action, or ``None`` where they share less than
+    ``min_share`` of its time or a cut has too little hand data to score (:func:`scorable`)."""
+    ca, cb, shared = common_spans(a, b)
+    return (ca, cb) if shared >= min_share and scorable(ca) and scorable(cb) else None
+
+
 def fused_count(joints: np.ndarray) -> int:
     """Frames of ``(T, 21, 3)`` joints with the hand (:func:`hand_frames`)."""
     return int(hand_frames(joints).sum())

@@ -31,7 +31,7 @@ import numpy as np
 from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline.context import StepContext, read_output_json
-from analysis.similarity.motion_data import Motion, common_spans, fused_count, fused_span, scorable, unfused_joints
+from analysis.similarity.motion_data import Motion, comparable_cuts, fused_count, fused_span, scorable, unfused_joints
 from analysis.verdict import actions as actions_step
 from analysis.verdict.templates import Template, load_template, store_thresholds
 from analysis.verdict.thresholds import ActionThreshold, combine, from_record, matches, template_thresholds
@@ -50,19 +50,6 @@ def action_motion(X: np.ndarray, start: int, end: int) -> tuple[np.ndarray, floa
     its joints fused)."""
     seg = X[start : end + 1]
     return seg, fused_count(seg) / len(seg) if len(seg) else 0.0
-
-
-def comparable_pairs(joints: np.ndarray, repetitions: list[np.ndarray], min_share: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """An action's ``(F, 21, 3)`` hand against each ``(F_r, 21, 3)`` repetition of its template action
-    (both over the action's whole frame-set range), each pair cut to the time both have the hand
-    (:func:`~analysis.similarity.motion_data.common_spans`); pairs sharing less than ``min_share`` of
-    the action's time, or with too little hand data in a cut, left out."""
-    out = []
-    for rep in repetitions:
-        a, b, shared = common_spans(joints, rep)
-        if shared >= min_share and scorable(a) and scorable(b):
-            out.append((a, b))
-    return out
 
 
 def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Template, model: Any, thresholds: Mapping[int, ActionThreshold]) -> list[dict]:
@@ -101,7 +88,7 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
         row["hand_share"] = round(share, 3)
         never = unfused_joints(joints)
         refs = [r for r in template.action_joints(aid) if scorable(fused_span(r))]
-        compared = comparable_pairs(joints, refs, settings.min_hand_share)
+        compared = [c for c in (comparable_cuts(joints, r, settings.min_hand_share) for r in refs) if c is not None]
         if not refs or th is None:
             row.update(
                 scored=False, similarity=None, per_repetition=[], passed=False, reason=f"not scored: the template has no usable hand data for action {aid}"

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.similarity.motion_data import Motion, common_spans, fused_span, scorable
+from analysis.similarity.motion_data import Motion, comparable_cuts, fused_span, scorable
 from analysis.verdict.templates import Template
 from recorder.config import ScoreSettings
 
@@ -113,10 +113,10 @@ def repetition_matrices(template: Template, model: Any, min_share: float) -> dic
         motions, idx = [], []
         for i in range(k):
             for j in range(k):
-                a, b, shared = common_spans(reps[i], reps[j]) if i != j else (None, None, 0.0)
-                if shared >= min_share and scorable(a) and scorable(b):
+                cut = comparable_cuts(reps[i], reps[j], min_share) if i != j else None
+                if cut is not None:
                     idx.append((i, j, len(motions)))
-                    motions += [Motion(a, str(action), "template", str(template.folder)), Motion(b, str(action), "template", str(template.folder))]
+                    motions += [Motion(x, str(action), "template", str(template.folder)) for x in cut]
         if idx:
             at = np.array(idx)
             m[at[:, 0], at[:, 1]] = model.score(motions, np.stack([at[:, 2], at[:, 2] + 1], axis=1))

@@ -159,7 +159,13 @@ class ScoreSettings:
         min_exclusive=True,
     )  # fmt: skip
     combine: Literal["median", "max"] = _setting("max", "an action's similarity to a template of several repetitions: the best (max) or their median")
-    min_hand_share: float = _setting(0.3, "an action is scored only if the hand was fused in at least this share of its frame sets", min=0.0, max=1.0)
+    min_hand_share: float = _setting(
+        0.3,
+        "an action is scored only if the hand was fused in at least this share of its frame sets, and only against the template repetitions "
+        "that have the hand at the same times for at least this share of the action",
+        min=0.0,
+        max=1.0,
+    )
 
 
 @dataclass(frozen=True)

@@ -246,13 +246,6 @@ def fused_span(joints: np.ndarray) -> np.ndarray:
     return joints[full[0] : full[-1] + 1] if len(full) else joints[:0]
 
 
-def fused_time_share(joints: np.ndarray) -> tuple[float, float]:
-    """Where ``(T, 21, 3)`` joints have the hand (:func:`hand_frames`), as shares of their time:
-    ``(first frame / T, (last frame + 1) / T)``; ``(0.0, 0.0)`` when no frame has it."""
-    full = np.flatnonzero(hand_frames(joints))
-    return (full[0] / len(joints), (full[-1] + 1) / len(joints)) if len(full) else (0.0, 0.0)
-
-
 def common_spans(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Two motions of one action, each kept only at the times of the action where both have the hand.
 

@@ -149,7 +149,7 @@ class ScoreSettings:
     model: str = _setting("", "folder written by `asmcheck train similarity` (relative paths: to the working directory); empty: no score step")
     threshold: float | None = _setting(
         None,
-        "one fixed threshold for every action, e.g. chosen on labelled sessions by `asmcheck eval score`; unset: each action's threshold "
+        "one fixed threshold for every action, e.g. chosen on labelled sessions by `asmcheck eval score`; unset: the threshold "
         "from the template's good repetitions (settings.score.false_alarm_rate)",
         min=0.0,
         max=1.0,
@@ -158,7 +158,7 @@ class ScoreSettings:
         0.01, "share of correct actions a template's leave-one-out threshold may fail (with thresholds from good repetitions)", min=0.0, max=0.5,
         min_exclusive=True,
     )  # fmt: skip
-    combine: Literal["median", "max"] = _setting("max", "an action's similarity to a template of several repetitions: the best (max) or their median")
+    combine: Literal["median", "max"] = _setting("median", "an action's similarity to a template of several repetitions: their median, or the best (max)")
     min_hand_share: float = _setting(
         0.3,
         "an action is scored only if the hand was fused in at least this share of its frame sets, and only against the template repetitions "

@@ -27,26 +27,35 @@ def test_leave_one_out_combines_the_other_repetitions() -> None:
 
 @pytest.mark.parametrize(("k", "rate"), [(3, 0.01), (3, 0.05), (8, 0.01)])
 def test_the_false_alarm_rate_holds_on_fresh_draws(k: int, rate: float) -> None:
-    """Five actions whose correct executions score logit-normally (each its own mean, one spread, some near
-    saturation): over many templates of k repetitions each, fresh correct actions fail at about ``rate``."""
+    """Correct executions of five actions score logit-normally (one mean and spread, some near saturation):
+    over many templates of k repetitions each, fresh correct actions fail at about ``rate``."""
     rng = np.random.default_rng(3)
-    means = np.array([4.0, 2.5, 6.0, 1.0, 3.0])  # similarities about 0.98, 0.92, 0.998, 0.73, 0.95
-    sd = 1.2
-    templates, fresh = 400, 2000
-    failed = np.zeros(len(means))
-    for _ in range(templates):
-        loo = {a + 1: _sigmoid(rng.normal(mu, sd, k)) for a, mu in enumerate(means)}
+    mean, sd, actions = 2.5, 1.5, 5  # similarities about 0.92, from 0.5 to 0.995 within two sd
+    templates, fresh = 1000, 2000
+    failed = np.zeros(templates)
+    for i in range(templates):
+        loo = {a + 1: _sigmoid(rng.normal(mean, sd, k)) for a in range(actions)}
         ths = loo_thresholds(loo, rate, floor=0.0)
-        th = np.array([ths[a + 1].threshold for a in range(len(means))])
-        assert all(ths[a].source == "leave-one-out" for a in ths)
-        draws = _sigmoid(rng.normal(means[:, None], sd, (len(means), fresh)))
-        failed += (draws < th[:, None]).mean(axis=1)
-    far = failed / templates
-    # each action's rate within 35% of the target (the spread is pooled over the actions), and the mean within 15%
-    assert np.all(np.abs(far - rate) < 0.35 * rate), far
-    assert abs(far.mean() - rate) < 0.15 * rate, far.mean()
-    # the threshold sits below the repetitions: a plain minimum of three would fail far more often
-    assert np.all(th < _sigmoid(means))
+        assert all(t.source == "leave-one-out" for t in ths.values())
+        assert len({t.threshold for t in ths.values()}) == 1  # one bound, pooled over the actions
+        failed[i] = (_sigmoid(rng.normal(mean, sd, fresh)) < ths[1].threshold).mean()
+    assert abs(failed.mean() - rate) < 0.15 * rate, failed.mean()
+
+
+def test_actions_that_agree_closer_get_the_same_bound() -> None:
+    """Repetitions of one action agreeing at 0.99 say little of how a new operator's action scores against them:
+    every action with two or more leave-one-out similarities takes the pooled bound; one with fewer, the floor."""
+    loo = {1: np.array([0.902, 0.886, 0.835]), 2: np.array([0.801, 0.581, 0.424]), 4: np.array([0.990, 0.986, 0.986]), 5: np.array([0.9])}
+    ths = loo_thresholds(loo, 0.01, floor=0.01)
+    x = logit(np.concatenate([loo[1], loo[2], loo[4]]))
+    from scipy.stats import t as student_t
+
+    bound = x.mean() - student_t.ppf(0.99, 8) * x.std(ddof=1) * np.sqrt(1 + 1 / 9)
+    for a in (1, 2, 4):
+        assert ths[a].threshold == pytest.approx(_sigmoid(bound)) and ths[a].source == "leave-one-out"
+    assert ths[4].loo == (0.990, 0.986, 0.986)
+    assert ths[5].threshold == 0.01 and ths[5].source == "floor"
+    assert all(t.threshold == 0.3 and t.source == "floor" for t in loo_thresholds(loo, 0.01, floor=0.3).values())
 
 
 def test_the_floor_and_a_single_repetition() -> None:

@@ -3,7 +3,7 @@
 #
 #   bash tools/verdict_suite.sh WORKDIR      (PER_MODE=10 JOBS=2 by default: 60 suite sessions, 3 template and 10 labelled ones)
 #
-# 1. render 5 correct sessions and register the first 3 that can be a template (k = 3: each action's threshold
+# 1. render 5 correct sessions and register the first 3 that can be a template (k = 3: the actions' threshold
 #    from their leave-one-out similarities, settings.score.false_alarm_rate);
 # 2. render the suite (PER_MODE sessions of every deviation mode), analyse it, `asmcheck eval verdicts`;
 # 3. render a labelled set (5 correct, 5 wrong-motion), choose the labelled threshold on it

@@ -13,7 +13,7 @@ resumes at the first phase not done:
 3. ``report``: the tuned settings and the procedure's own on the reporting recordings.
 4. ``templates``: the training recordings analysed with the tuned settings; those analysed as a
    correct assembly (the template's own checks) are registered as the template
-   (``STATION/templates``), each action's threshold from their leave-one-out similarities; the
+   (``STATION/templates``), the actions' threshold from their leave-one-out similarities; the
    others are listed as left out.
 5. ``procedure``: ``STATION/procedure.toml``, the procedure with the models, templates and tuned
    settings, so that ``asmcheck analyze SESSION -p STATION/procedure.toml`` needs no ``--set``; and

@@ -1,19 +1,22 @@
-"""Score thresholds from good repetitions only: each action's threshold from the leave-one-out
+"""Score thresholds from good repetitions only: the actions' threshold from the leave-one-out
 similarities of the template's repetitions, at a false-alarm rate the user sets.
 
 With k correct repetitions of an action, repetition i scored against the other k - 1 (combined by
 their median or best, as a new action is against all k) gives k similarities of a *correct*
 action; nothing labelled wrong is needed. The similarities live on the model's logit scale
-(``log(s / (1 - s))``, where a sigmoid output near 0 or 1 is spread out again). Three repetitions
-say little about one action's spread, so the spread is pooled over the actions: with per-action
-means ``m_a`` and the pooled standard deviation ``sd`` (``n - A`` degrees of freedom over ``n``
-similarities of ``A`` actions), action a's threshold is the lower one-sided prediction bound::
+(``log(s / (1 - s))``, where a sigmoid output near 0 or 1 is spread out again). A few repetitions of
+one performer set say little about how a new operator's action scores against them: the
+repetitions of one action can agree closely (0.99) where new operators' correct actions score 0.5-0.9
+against them (docs/experiments.md). So the bound is pooled over the actions: with the mean ``m`` and
+standard deviation ``sd`` of all ``n`` leave-one-out similarities of the actions with at least two,
+every such action's threshold is the lower one-sided prediction bound::
 
-    logit(threshold_a) = m_a - t(1 - rate; n - A) * sd * sqrt(1 + 1 / k_a)
+    logit(threshold) = m - t(1 - rate; n - 1) * sd * sqrt(1 + 1 / n)
 
-which a fresh correct action falls below with probability ``rate`` where the logits are normal.
-It never drops below the model's calibrated threshold (the floor). With fewer than two repetitions
-of every action (a template of one session) there is no leave-one-out: the floor is the threshold.
+which a fresh correct action falls below with probability ``rate`` where the logits are normal. It
+never drops below the model's calibrated threshold (the floor). An action with fewer than two
+leave-one-out similarities (a template of one session, or repetitions too little seen to pair) takes
+the floor.
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ from recorder.config import ScoreSettings
 #: how the stored leave-one-out similarities paired the repetitions: thresholds stored otherwise (by
 #: earlier versions, over each repetition's whole fused span) are computed again
 PAIRING = "common time with the hand"
+#: how the bound was drawn from them (thresholds stored otherwise, one bound per action, are computed again)
+BOUND = "pooled over the actions"
 EPS = 1e-6  # similarities are clipped to [EPS, 1 - EPS] before the logit (a float32 sigmoid saturates)
 
 
@@ -71,12 +76,12 @@ def leave_one_out(matrix: np.ndarray, how: str) -> np.ndarray:
 
 
 def loo_thresholds(loo: Mapping[int, np.ndarray], rate: float, floor: float) -> dict[int, ActionThreshold]:
-    """Per action, the threshold from its repetitions' leave-one-out similarities (see the module docstring).
+    """Per action, the threshold from the repetitions' leave-one-out similarities (see the module docstring).
 
     Parameters
     ----------
     loo
-        Action id -> ``(k_a,)`` leave-one-out similarities in [0, 1] (``k_a`` < 2: none usable).
+        Action id -> ``(k_a,)`` leave-one-out similarities in [0, 1] (``k_a`` < 2: the action takes the floor).
     rate
         The false-alarm rate, in (0, 0.5].
     floor
@@ -84,19 +89,17 @@ def loo_thresholds(loo: Mapping[int, np.ndarray], rate: float, floor: float) -> 
     """
     from scipy.stats import t as student_t
 
-    usable = {a: logit(v) for a, v in loo.items() if len(v) >= 2}
-    n = sum(len(v) for v in usable.values())
-    dof = n - len(usable)
     out = {a: ActionThreshold(floor, "floor", tuple(float(x) for x in v)) for a, v in loo.items()}
-    if dof < 1:
+    usable = [a for a, v in loo.items() if len(v) >= 2]
+    if not usable:
         return out
-    sd = float(np.sqrt(sum(float(np.sum((v - v.mean()) ** 2)) for v in usable.values()) / dof))
-    q = float(student_t.ppf(1 - rate, dof))
-    for a, v in usable.items():
-        bound = float(v.mean() - q * sd * np.sqrt(1 + 1 / len(v)))
-        th = float(1 / (1 + np.exp(-bound)))
-        source = "leave-one-out" if th > floor else "floor"
-        out[a] = ActionThreshold(max(th, floor), source, tuple(float(x) for x in loo[a]))
+    x = logit(np.concatenate([np.asarray(loo[a], float) for a in usable]))
+    n = len(x)
+    bound = float(x.mean() - student_t.ppf(1 - rate, n - 1) * x.std(ddof=1) * np.sqrt(1 + 1 / n))
+    th = float(1 / (1 + np.exp(-bound)))
+    source = "leave-one-out" if th > floor else "floor"
+    for a in usable:
+        out[a] = ActionThreshold(max(th, floor), source, tuple(float(v) for v in loo[a]))
     return out
 
 
@@ -138,6 +141,7 @@ def template_thresholds(template: Template, model: Any, settings: ScoreSettings,
         "combine": settings.combine,
         "min_hand_share": settings.min_hand_share,
         "pairing": PAIRING,
+        "bound": BOUND,
         "repetitions": len(template.repetitions),
         "actions": {str(a): t.to_json() for a, t in ths.items()},
     }
@@ -145,11 +149,11 @@ def template_thresholds(template: Template, model: Any, settings: ScoreSettings,
 
 def matches(stored: dict | None, settings: ScoreSettings, model_id: dict) -> bool:
     """Whether stored thresholds were computed with this model, false-alarm rate, combination, hand
-    share and pairing (:data:`PAIRING`)."""
+    share, pairing (:data:`PAIRING`) and bound (:data:`BOUND`)."""
     if not stored:
         return False
     same = stored.get("fingerprint") == model_id["fingerprint"] and stored.get("floor") == model_id.get("floor")
-    same = same and stored.get("pairing") == PAIRING and stored.get("min_hand_share") == settings.min_hand_share
+    same = same and stored.get("pairing") == PAIRING and stored.get("bound") == BOUND and stored.get("min_hand_share") == settings.min_hand_share
     return same and stored.get("false_alarm_rate") == settings.false_alarm_rate and stored.get("combine") == settings.combine
 
 
@@ -162,7 +166,7 @@ def describe(record: dict) -> list[str]:
     """``template.json``'s ``thresholds`` for ``asmcheck info``: one line, then one per action."""
     k = record["repetitions"]
     how = (
-        f"from {k} good repetitions (leave-one-out) at a false-alarm rate of {record['false_alarm_rate']:g}, {record['combine']} over the repetitions"
+        f"from {k} good repetitions (leave-one-out) at a false-alarm rate of {record['false_alarm_rate']:g}, {record['combine']} over the repetitions, one bound for the actions"
         if k >= 2
         else "the model's calibrated threshold (one repetition: no leave-one-out possible)"
     )

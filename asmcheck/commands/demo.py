@@ -29,7 +29,7 @@ def demo(
     """The main job on the embedded default: simulate a station's sessions, register a template, analyse and judge every test
     session, and compare each verdict with the simulator's truth.
 
-    Sessions: three correct ones become the template (its repetitions: each action's threshold comes from how they score
+    Sessions: three correct ones become the template (its repetitions: the actions' threshold comes from how they score
     against each other), and six test sessions (one correct, one each with skip-stage, swap-order,
     rework, wrong-motion and incomplete) are analysed with `asmcheck analyze`'s steps. The models are the shipped ones
     (tools/make_demo_models.sh made them from other simulated sessions). Each test session's Rerun recording is

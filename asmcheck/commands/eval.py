@@ -79,7 +79,7 @@ def eval_score(
     Scores every action against the template and prints the one threshold that best separates correct from
     wrong-motion actions (for stations with labelled wrong examples: set it with --set settings.score.threshold=T
     or in the procedure), and, side by side, the accuracy, false-alarm rate and detection rate of both it and the
-    template's per-action thresholds (settings.score.threshold unset) on these actions.
+    template's thresholds (settings.score.threshold unset) on these actions.
     """
     from analysis.similarity.model import load_model
     from analysis.verdict.score import calibrate_threshold
@@ -107,7 +107,7 @@ def eval_score(
         f"template thresholds ({result['template_source']['source']}): " + ", ".join(f"action {a} {t:.4g}" for a, t in result["template_thresholds"].items())
     )
     typer.echo(f"  {'threshold':<40} {'accuracy':>8} {'false alarms':>12} {'detected':>8}")
-    for name, key in (("labelled (one for every action)", "labelled"), ("from good repetitions (per action)", "template")):
+    for name, key in (("labelled (one for every action)", "labelled"), ("from good repetitions", "template")):
         r = result[key]
         typer.echo(f"  {name:<40} {r['accuracy']:8.3f} {r['false_alarm_rate']:12.3f} {r['detection_rate']:8.3f}")
 

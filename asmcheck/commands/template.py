@@ -28,8 +28,8 @@ def template_add(
     """Register analysed, correct SESSIONs' actions as the standard template of their procedure, one repetition each.
 
     `asmcheck analyze` then scores every later session's actions against every repetition (the score step). With
-    settings.score.model set, each action's threshold is computed from the repetitions scored against each other
-    (leave-one-out, at settings.score.false_alarm_rate) and stored with the template; one repetition gives no
+    settings.score.model set, the actions' threshold is computed from the repetitions scored against each other
+    (leave-one-out, at settings.score.false_alarm_rate, one bound pooled over the actions) and stored with the template; one repetition gives no
     leave-one-out, and the model's calibrated threshold is used. `asmcheck info` shows them.
     """
     from analysis.pipeline.runner import load_session_procedure

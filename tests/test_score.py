@@ -53,7 +53,7 @@ def test_score_actions_with_a_trained_model(tmp_path: Path) -> None:
     assert asked[0][6:9] == [(20, 15), (20, 18), (20, 20)] and rows[4]["scored"] and len(rows[4]["per_repetition"]) == 3
     assert not rows[5]["scored"] and rows[5]["reason"] == "not scored: the hand was fused at no time that a template repetition shares for 30% of the action"
     assert rows[0]["hand_share"] == 1.0 and rows[0]["passed"] and rows[0]["similarity"] >= result.threshold and rows[0]["reason"] == ""
-    assert len(rows[0]["per_repetition"]) == 3 and rows[0]["similarity"] == pytest.approx(np.median(rows[0]["per_repetition"]), abs=1e-4)  # settings.score.combine
+    assert len(rows[0]["per_repetition"]) == 3 and rows[0]["similarity"] == pytest.approx(np.median(rows[0]["per_repetition"]), abs=1e-4)
     assert not rows[1]["passed"] and rows[1]["similarity"] < rows[0]["similarity"] and rows[1]["scored"]
     assert rows[1]["reason"] == f"similarity {rows[1]['similarity']:.3g} to the template is below the threshold {result.threshold:.3g} (setting)"
     assert rows[2]["similarity"] is None and not rows[2]["passed"] and not rows[2]["scored"]

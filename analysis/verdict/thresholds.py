@@ -166,7 +166,8 @@ def describe(record: dict) -> list[str]:
     """``template.json``'s ``thresholds`` for ``asmcheck info``: one line, then one per action."""
     k = record["repetitions"]
     how = (
-        f"from {k} good repetitions (leave-one-out) at a false-alarm rate of {record['false_alarm_rate']:g}, {record['combine']} over the repetitions, one bound for the actions"
+        f"from {k} good repetitions (leave-one-out) at a false-alarm rate of {record['false_alarm_rate']:g}, "
+        f"{record['combine']} over the repetitions, one bound for the actions"
         if k >= 2
         else "the model's calibrated threshold (one repetition: no leave-one-out possible)"
     )

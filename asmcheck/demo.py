@@ -8,10 +8,10 @@
    the two or three sessions the demo could afford generalise poorly): a single YOLO stage
    classifier, and the Siamese similarity model (pretrained on the simulator's motion model,
    fine-tuned on 30 analysed sessions) with its calibrated threshold (the floor of every threshold).
-3. Analyse the template sessions and register them as the procedure's standard template; each
-   action's threshold from the three repetitions scored against each other
-   (:mod:`analysis.verdict.thresholds`) is stored with the template and printed, and the demo
-   judges with the similarity model's calibrated threshold (:func:`demo_overrides` says why).
+3. Analyse the template sessions and register them as the procedure's standard template; the
+   threshold from the three repetitions scored against each other
+   (:mod:`analysis.verdict.thresholds`) is stored with the template, printed and judged with, as
+   the product does where no threshold is set.
 4. Analyse every test session (``--jobs`` at a time) and compare each verdict with the simulator's
    truth (:func:`analysis.verdict.verdict.check_against_truth`).
 
@@ -152,15 +152,11 @@ def model_threshold(similarity: Path) -> float:
 
 
 def demo_overrides(out: Path, stages: Path, similarity: Path) -> tuple[str, ...]:
-    """The settings the demo analyses with: MediaPipe thresholds for renders, its models and templates, and the similarity
-    model's calibrated threshold for every action. The thresholds from the three repetitions are stored with the template
-    and printed, but not used: on the demo's correct test session they fail action 1 (similarity 0.53 against 0.975,
-    docs/experiments.md), three renders of two operators being closer to each other than to a new operator."""
+    """The settings the demo analyses with: MediaPipe thresholds for renders, its models and templates."""
     return (
         *KEYPOINTS,
         f'settings.stages.models="{stages}"',
         f'settings.score.model="{similarity}"',
-        f"settings.score.threshold={model_threshold(similarity)}",
         f'templates.dir="{out / "templates"}"',
     )
 
@@ -196,7 +192,7 @@ def run_demo(out: Path, config: DemoConfig | None = None, say: Callable[[str], N
         t = store_template_thresholds(add_template(templates, procedure), procedure)
         say(f"  registered {len(t.actions)} actions of {', '.join(p.name for p in templates)} as the template in {t.folder}")
         ths = ", ".join(f"action {a} {v['threshold']:.3g} ({v['source']})" for a, v in t.thresholds["actions"].items())
-        say(f"  thresholds from the {len(templates)} repetitions (stored, not used by the demo): {ths}")
+        say(f"  thresholds from the {len(templates)} repetitions: {ths}")
     else:
         say(f"template: {load_template(procedure).folder} (kept)")
     tests = [out / s.name for s in PLAN if s.role == "test"]

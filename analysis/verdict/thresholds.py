@@ -6,8 +6,8 @@ their median or best, as a new action is against all k) gives k similarities of 
 action; nothing labelled wrong is needed. The similarities live on the model's logit scale
 (``log(s / (1 - s))``, where a sigmoid output near 0 or 1 is spread out again). A few repetitions of
 one performer set say little about how a new operator's action scores against them: the
-repetitions of one action can agree closely (0.99) where new operators' correct actions score 0.5-0.9
-against them (docs/experiments.md). So the bound is pooled over the actions: with the mean ``m`` and
+repetitions of one action can agree closely (0.99) where some new operators' correct actions score
+0.16-0.69 against them (docs/experiments.md). So the bound is pooled over the actions: with the mean ``m`` and
 standard deviation ``sd`` of all ``n`` leave-one-out similarities of the actions with at least two,
 every such action's threshold is the lower one-sided prediction bound::
 

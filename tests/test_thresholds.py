@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.stats import t as student_t
 
 from analysis.verdict.thresholds import leave_one_out, logit, loo_thresholds
 
@@ -48,8 +49,6 @@ def test_actions_that_agree_closer_get_the_same_bound() -> None:
     loo = {1: np.array([0.902, 0.886, 0.835]), 2: np.array([0.801, 0.581, 0.424]), 4: np.array([0.990, 0.986, 0.986]), 5: np.array([0.9])}
     ths = loo_thresholds(loo, 0.01, floor=0.01)
     x = logit(np.concatenate([loo[1], loo[2], loo[4]]))
-    from scipy.stats import t as student_t
-
     bound = x.mean() - student_t.ppf(0.99, 8) * x.std(ddof=1) * np.sqrt(1 + 1 / 9)
     for a in (1, 2, 4):
         assert ths[a].threshold == pytest.approx(_sigmoid(bound)) and ths[a].source == "leave-one-out"

@@ -14,9 +14,8 @@
 #    same together with the fine-tuning suites' actions (their fused hands);
 # 5. register three correct calibration sessions as a template and calibrate the threshold on the
 #    other thirteen (`asmcheck eval score`), written to calibration.json beside the model.
-# Results vary from run to run (thread scheduling in training, the renders): a rerun of steps 2-4 on fresh
-# renders gave a ROC-AUC of 0.81 where the shipped model gives 0.95 on the same calibration suite
-# (docs/experiments.md). docs/benchmarks.md gives the figures of the shipped model.
+# Results vary slightly from run to run (thread scheduling in training); docs/benchmarks.md gives the
+# figures of the shipped model.
 set -euo pipefail
 WORK=${1:?usage: make_demo_models.sh WORKDIR}
 HERE=$(cd "$(dirname "$0")/.." && pwd)

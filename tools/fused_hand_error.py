@@ -15,13 +15,15 @@ Reports, sets no target.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
+from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.similarity.motion_data import hand_frames
+from analysis.verdict.actions import read_actions
+from recorder.errors import AsmcheckError
 
 TIPS, KNUCKLES = [4, 8, 12, 16, 20], [5, 9, 13, 17]
 
@@ -49,10 +51,14 @@ def action_errors(fused: np.ndarray, true: np.ndarray) -> dict[str, float]:
 
 
 def session_errors(session: Path) -> list[dict[str, float]]:
-    X = read_keypoints3d(session / "analysis" / "keypoints3d.parquet")["X"]
-    J = np.load(session / "ground_truth" / "kinect.joints3d.npy")[: len(X)]
+    truth = session / "ground_truth" / "kinect.joints3d.npy"
+    if not truth.is_file():
+        raise AsmcheckError(truth, "missing: not a simulated session")
+    acts = read_actions(session)
+    X = read_keypoints3d(session / "analysis" / KEYPOINTS)["X"]
+    J = np.load(truth)[: len(X)]
     out = []
-    for act in json.loads((session / "analysis" / "actions.json").read_text())["actions"]:
+    for act in acts.get("actions", []):
         x, j = X[act["start_set"] : act["end_set"] + 1], J[act["start_set"] : act["end_set"] + 1]
         x, j = x[: len(j)], j[: len(x)]
         keep = hand_frames(x) & np.isfinite(x[:, 0, 0])
@@ -78,7 +84,12 @@ def main() -> None:
     args = ap.parse_args()
     if bool(args.sessions) == (args.sim is not None):
         ap.error("give analysed SESSIONs or --sim N")
-    rows = simulated_errors(args.sim) if args.sim is not None else [r for s in args.sessions for r in session_errors(s)]
+    try:
+        rows = simulated_errors(args.sim) if args.sim is not None else [r for s in args.sessions for r in session_errors(s)]
+    except AsmcheckError as exc:
+        ap.exit(2, f"error: {exc}\n")
+    if not rows:
+        ap.exit(2, "error: no action with 5 or more frame sets with the hand\n")
     print(f"{len(rows)} actions; RMS per axis in mm (lag-1: a correlation), 10th / 50th / 90th percentile")
     for key in rows[0]:
         p = np.percentile([r[key] for r in rows], [10, 50, 90])

@@ -31,7 +31,7 @@ import numpy as np
 from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline.context import StepContext, read_output_json
-from analysis.similarity.motion_data import Motion, comparable_cuts, fused_count, fused_span, scorable, unfused_joints
+from analysis.similarity.motion_data import Motion, comparable_cuts, fused_count, unfused_joints
 from analysis.verdict import actions as actions_step
 from analysis.verdict.templates import Template, load_template, store_thresholds
 from analysis.verdict.thresholds import ActionThreshold, combine, from_record, matches, template_thresholds
@@ -87,7 +87,7 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
         joints, share = action_motion(X, act["start_set"], act["end_set"])
         row["hand_share"] = round(share, 3)
         never = unfused_joints(joints)
-        refs = [r for r in template.action_joints(aid) if scorable(fused_span(r))]
+        refs = template.scorable_joints(aid)
         compared = [c for c in (comparable_cuts(joints, r, settings.min_hand_share) for r in refs) if c is not None]
         if not refs or th is None:
             row.update(

@@ -25,6 +25,7 @@ import numpy as np
 from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline.context import read_output_arrays
+from analysis.similarity.motion_data import fused_span, scorable
 from analysis.verdict import actions as actions_step
 from recorder.config import Procedure
 from recorder.errors import AsmcheckError
@@ -77,6 +78,10 @@ class Template:
     def action_joints(self, action: int) -> list[np.ndarray]:
         """Every repetition's ``(T, 21, 3)`` hand of one action (repetitions without it left out)."""
         return [r.joints[action] for r in self.repetitions if action in r.joints]
+
+    def scorable_joints(self, action: int) -> list[np.ndarray]:
+        """:meth:`action_joints` of the repetitions with enough hand data to score (:func:`~analysis.similarity.motion_data.scorable`)."""
+        return [j for j in self.action_joints(action) if scorable(fused_span(j))]
 
 
 def _correct_actions(session_path: Path, procedure: Procedure) -> tuple[list[dict], np.ndarray]:

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.similarity.motion_data import Motion, comparable_cuts, fused_span, scorable
+from analysis.similarity.motion_data import Motion, comparable_cuts
 from analysis.verdict.templates import Template
 from recorder.config import ScoreSettings
 
@@ -110,7 +110,7 @@ def repetition_matrices(template: Template, model: Any, min_share: float) -> dic
     a pair sharing less than ``min_share`` of it stays NaN."""
     out = {}
     for action in sorted({a for r in template.repetitions for a in r.joints}):
-        reps = [j for j in template.action_joints(action) if scorable(fused_span(j))]
+        reps = template.scorable_joints(action)
         k = len(reps)
         m = np.full((k, k), np.nan)
         motions, idx = [], []

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recorder.sim.raycast import Box, Capsules, Material
+from recorder.sim.raycast import Capsules, Material
 
 HAND_ID = 100
 FOREARM_ID = 101
@@ -139,11 +139,17 @@ def hand_primitives(shape: HandShape, joints_world: np.ndarray, rotation: np.nda
         radii = [r * (1.25 if f == "thumb" and k == 0 else 1.0 - 0.08 * k) for k in range(len(pairs))]
         prims.append(Capsules(joints_world[[i for i, _ in pairs]], joints_world[[j for _, j in pairs]], np.array(radii), skin))
     wrist = joints_world[0]
-    rim_a = np.stack([wrist, wrist, wrist, wrist, joints_world[5]])
-    rim_b = joints_world[[5, 9, 13, 17, 17]]
-    prims.append(Capsules(rim_a, rim_b, np.array([0.0115, 0.0115, 0.0115, 0.0105, 0.0105]), skin))
-    center = (wrist + joints_world[5] + joints_world[17]) / 3 * 0.6 + joints_world[9] * 0.4 - rotation[:, 1] * 0.01
-    prims.append(Box(center, rotation, np.array([0.030, 0.042, 0.0105]), skin))
+    # the palm: rounded, a fan of capsules from the two sides of the wrist to the knuckles, the knuckles
+    # joined, and a second fan across the middle of the palm (no flat faces or sharp edges)
+    k = shape.radii["middle"] / _RADII["middle"]  # the operator's hand size
+    side = rotation[:, 0] * 0.016 * k
+    radial, ulnar = wrist + side, wrist - side
+    knuckles = joints_world[[5, 9, 13, 17]]
+    mid = 0.55 * knuckles + 0.45 * np.stack([radial, radial, ulnar, ulnar])
+    starts = np.concatenate([np.stack([radial, radial, ulnar, ulnar, radial]), knuckles[:3], mid[:3], mid])
+    ends = np.concatenate([np.stack([joints_world[5], joints_world[9], joints_world[13], joints_world[17], ulnar]), knuckles[1:], mid[1:], knuckles])
+    r = np.concatenate([[0.0125, 0.0125, 0.0120, 0.0110, 0.0125], [0.0105, 0.0100, 0.0095], [0.0130, 0.0130, 0.0125], [0.0110, 0.0110, 0.0105, 0.0095]])
+    prims.append(Capsules(starts, ends, r * k, skin))
     # forearm towards the operator's shoulder, with a sleeve from mid-forearm
     arm = shoulder_world - wrist
     arm /= np.linalg.norm(arm)

@@ -37,6 +37,9 @@ _BONES = {  # lengths of the three segments after the first joint
 }
 _RADII = {"thumb": 0.0105, "index": 0.0092, "middle": 0.0095, "ring": 0.0088, "little": 0.0077}
 _SPLAY = {"thumb": 0.0, "index": 0.06, "middle": 0.0, "ring": -0.07, "little": -0.15}  # rad about +z
+# the palm's capsules (metres, for the middle finger's radius in _RADII): wrist to knuckles (5), between the knuckles (3),
+# across the middle (3), the middle to the knuckles (4)
+_PALM_RADII = np.array([0.0125, 0.0125, 0.0120, 0.0110, 0.0125, 0.0105, 0.0100, 0.0095, 0.0130, 0.0130, 0.0125, 0.0110, 0.0110, 0.0105, 0.0095])
 
 
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -148,8 +151,7 @@ def hand_primitives(shape: HandShape, joints_world: np.ndarray, rotation: np.nda
     mid = 0.55 * knuckles + 0.45 * np.stack([radial, radial, ulnar, ulnar])
     starts = np.concatenate([np.stack([radial, radial, ulnar, ulnar, radial]), knuckles[:3], mid[:3], mid])
     ends = np.concatenate([np.stack([joints_world[5], joints_world[9], joints_world[13], joints_world[17], ulnar]), knuckles[1:], mid[1:], knuckles])
-    r = np.concatenate([[0.0125, 0.0125, 0.0120, 0.0110, 0.0125], [0.0105, 0.0100, 0.0095], [0.0130, 0.0130, 0.0125], [0.0110, 0.0110, 0.0105, 0.0095]])
-    prims.append(Capsules(starts, ends, r * k, skin))
+    prims.append(Capsules(starts, ends, _PALM_RADII * k, skin))
     # forearm towards the operator's shoulder, with a sleeve from mid-forearm
     arm = shoulder_world - wrist
     arm /= np.linalg.norm(arm)

@@ -64,6 +64,15 @@ def swap_palm() -> np.ndarray:
     return palm_path([*stops, (130, above(4)), (140, FIXTURE), (170, above(5)), (180, FIXTURE)])
 
 
+SWAP_JUMP = [(40, 1, 2), (80, 2, 4), (160, 4, 5), (200, 5, 6)]  # actions 2 and 3 swapped, seen as a jump when part 3 goes on
+
+
+def swap_jump_palm() -> np.ndarray:
+    """Actions 2 and 3 swapped (:data:`SWAP_JUMP`): part 3 fetched first, part 2 after the jump, during action 4's time."""
+    stops = [(0, FIXTURE), (10, above(1)), (20, FIXTURE), (50, above(3)), (60, FIXTURE), (90, above(2)), (100, FIXTURE)]
+    return palm_path([*stops, (130, above(4)), (140, FIXTURE), (170, above(5)), (180, FIXTURE)])
+
+
 REWORK = [(40, 1, 2), (80, 2, 3), (100, 3, 2), (130, 2, 3), (170, 3, 4), (200, 4, 5), (220, 5, 6)]  # part 2 out and in again
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from assembly_fakes import ENDS, PROC, REWORK, TIME_NS, correct_palm, forward, skip_palm, swap_palm, transitions
+from assembly_fakes import ENDS, PROC, REWORK, SWAP_JUMP, TIME_NS, correct_palm, forward, skip_palm, swap_jump_palm, swap_palm, transitions
 
 from analysis.verdict.actions import in_area, segment_actions
 
@@ -43,6 +43,16 @@ def test_swapped_actions_show_as_a_visit_to_the_later_area_first() -> None:
         (3, 80, 120, "end of previous action", []),
     ]
     assert acts["flags"] == ["action 2 hand went to area 3 (action 3's part) before area 2"]
+
+
+def test_a_visit_to_a_passed_over_area_belongs_to_the_action_passed_over() -> None:
+    """Actions 2 and 3 swapped, the stage jumping 2 -> 4 when part 3 goes on: part 2 is fetched during action 4's time."""
+    acts = segment_actions(PROC, transitions(SWAP_JUMP), swap_jump_palm(), TIME_NS)
+    assert _rows(acts) == [(1, 10, 40, "hand entered area 1", []), (4, 130, 160, "hand entered area 4", []), (5, 170, 200, "hand entered area 5", [])]
+    assert acts["missing"] == [2, 3]
+    assert acts["late"] == [{"action": 2, "name": "insert shaft", "area": 2, "during": 4, "visited_set": 90}]
+    late = "action 2 never completed (the hand went to its area during action 4)"
+    assert acts["flags"] == ["stage jumped 2 -> 4 at frame set 80", late, "action 3 never completed"]
 
 
 def test_rework_repeats_the_action_after_the_backward_step() -> None:

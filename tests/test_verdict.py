@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from assembly_fakes import ENDS, PROC, REWORK, TIME_NS, TIME_S, correct_palm, forward, scores_for, skip_palm, swap_palm, transitions
+from assembly_fakes import ENDS, PROC, REWORK, SWAP_JUMP, TIME_NS, TIME_S, correct_palm, forward, scores_for, skip_palm, swap_jump_palm, swap_palm, transitions
 
 from analysis.verdict.actions import segment_actions
 from analysis.verdict.verdict import check_against_truth, decide, report_lines
@@ -50,6 +50,21 @@ def test_skip_stage_fails_naming_the_action() -> None:
     # the same failures do not explain another deviation
     wrong = check_against_truth(report, [{"mode": "wrong-motion", "action": 3}])
     assert not wrong["matches"] and wrong["explained"] == [] and len(wrong["unexplained"]) == len(reasons)
+
+
+def test_a_swap_seen_as_a_jump_names_the_swapped_actions_only() -> None:
+    report = _report(transitions(SWAP_JUMP), swap_jump_palm())
+    assert _reasons(report) == [
+        "action 3 never completed",
+        "stage jumped 2 -> 4 at 8.0 s: stage 3 skipped",
+        "action 2 (insert shaft): out of order, its stage was passed over and the hand went to area 2 afterwards, during action 4",
+    ]
+    late = report["failures"][2]
+    assert late["category"] == "order" and late["time_s"] == 9.0
+    assert late["evidence"] == {"completed": [1, 4, 5], "check": "late", "visited_area": 2, "during": 4, "visited_set": 90, "visited_s": 9.0}
+    assert [a["passed"] for a in report["actions"]] == [True, True, True]  # actions 4 and 5, done right, are named by no reason
+    check = check_against_truth(report, [{"mode": "swap-order", "action": 2}])
+    assert check["matches"] and check["unexplained"] == [], check
 
 
 def test_swap_order_fails_naming_the_actions() -> None:

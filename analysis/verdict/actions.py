@@ -10,7 +10,10 @@ repeated action, the later actions completed before an out-of-order one): ``repe
 completed), ``out of order`` (completed before the action before it), and ``hand went to area b
 before area a``: during the action the hand dwelt (``VISIT_DWELL_S``) in another action's work
 area (:func:`area_sequence`) before its own, the trace of a part taken in the wrong order or of a
-skipped action. Output ``analysis/actions.json``.
+skipped action. A dwell in the area of an earlier action that the stage went past without completing
+(a jump over its stage) is that action's own trace, done late (a swap) or passed by: it is listed with
+the missing action (``late``: the action, its area, the action during which, the frame set), not as a
+flag of the action during which it happened. Output ``analysis/actions.json``.
 """
 
 from __future__ import annotations
@@ -92,10 +95,14 @@ def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndar
     period_s = float(np.median(np.diff(time_ns))) / 1e9 if len(time_ns) > 1 else 1.0
     dwell = max(2, round(VISIT_DWELL_S / period_s)) if period_s > 0 else 2
     visits = None if palm is None else area_sequence(procedure, palm)
+    late: dict[int, dict] = {}  # passed-over action -> the first visit to its area during a later action
     for tr in transitions:
         if tr["to"] != tr["from"] + 1:
-            flags.append(f"stage went back {tr['from']} -> {tr['to']} at frame set {tr['set_index']} (rework)")
-            prev_end = tr["set_index"]  # the redone action starts after the part came out again
+            if tr["to"] < tr["from"]:
+                flags.append(f"stage went back {tr['from']} -> {tr['to']} at frame set {tr['set_index']} (rework)")
+            else:
+                flags.append(f"stage jumped {tr['from']} -> {tr['to']} at frame set {tr['set_index']}")
+            prev_end = tr["set_index"]  # the next action starts after the part came out again, or after the jump
             continue
         k = tr["from"]  # action k takes stage k to k + 1
         action = next((a for a in procedure.actions if a.from_stage == k), None)
@@ -116,7 +123,10 @@ def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndar
                 if other.area == action.area:
                     continue
                 seen = first_visit(window == other.area, dwell)
-                if seen is not None and (own is None or seen < own):
+                if seen is not None and other.id < action.id and other.id not in completed:
+                    # the stage went past `other` without completing it: this visit is its late execution (a swap) or a pass-by
+                    late.setdefault(other.id, {"action": other.id, "name": other.name, "area": other.area, "during": action.id, "visited_set": prev_end + seen})
+                elif seen is not None and (own is None or seen < own):
                     item_flags.append(f"hand went to area {other.area} (action {other.id}'s part) before area {action.area}")
                     own_at = None if own is None else prev_end + own
                     evidence.append(
@@ -151,9 +161,10 @@ def segment_actions(procedure: Procedure, transitions: list[dict], palm: np.ndar
         )
         prev_end = end
     missing = [a.id for a in procedure.actions if a.id not in completed]
-    flags += [f"action {m} never completed" for m in missing]
+    late_visits = [late[m] for m in missing if m in late]
+    flags += [f"action {m} never completed" + (f" (the hand went to its area during action {late[m]['during']})" if m in late else "") for m in missing]
     flags += [f"action {a['action']} {f}" for a in actions for f in a["flags"]]
-    return {"actions": actions, "missing": missing, "flags": flags}
+    return {"actions": actions, "missing": missing, "late": late_visits, "flags": flags}
 
 
 def run(ctx: StepContext) -> list[str]:

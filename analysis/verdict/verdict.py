@@ -83,20 +83,20 @@ def action_failures(acts: dict, time_s: np.ndarray) -> list[dict]:
     done = acts.get("actions", [])
     late = {v["action"]: v for v in acts.get("late", [])}
     for m in acts.get("missing", []):
-        before = [a for a in done if a["action"] < m]
-        at_set = min(int(before[-1]["end_set"]), len(time_s) - 1) if before else 0
         evidence = {"completed": [a["action"] for a in done]}
-        row = {"kind": "action", "category": "missing", "action": m, "set_index": at_set, "time_s": _at(time_s, at_set)}
         if m in late:  # the stage went past it, and the hand went to its area afterwards: done late
             v = late[m]
-            at_set = min(int(v["visited_set"]), len(time_s) - 1)
-            visit = {"visited_area": v["area"], "during": v["during"], "visited_set": v["visited_set"], "visited_s": round(_at(time_s, at_set), 3)}
-            evidence |= {"check": "late", **visit}
+            category, at_set = "order", min(int(v["visited_set"]), len(time_s) - 1)
+            evidence |= {"check": "late", "visited_area": v["area"], "during": v["during"], "visited_set": v["visited_set"]}
+            evidence["visited_s"] = round(_at(time_s, at_set), 3)
             reason = f"action {m} ({v['name']}): out of order, its stage was passed over and the hand went to area {v['area']} afterwards"
             reason += f", during action {v['during']}"
-            out.append({**row, "category": "order", "set_index": at_set, "time_s": _at(time_s, at_set), "reason": reason, "evidence": evidence})
-            continue
-        out.append({**row, "reason": f"action {m} never completed", "evidence": evidence})
+        else:
+            before = [a for a in done if a["action"] < m]
+            category, at_set = "missing", min(int(before[-1]["end_set"]), len(time_s) - 1) if before else 0
+            reason = f"action {m} never completed"
+        row = {"kind": "action", "category": category, "action": m, "set_index": at_set, "time_s": _at(time_s, at_set)}
+        out.append({**row, "reason": reason, "evidence": evidence})
     for act in done:
         evidence = act.get("evidence", [])
         for i, flag in enumerate(act.get("flags", [])):

@@ -358,22 +358,27 @@ def test_sigterm_finalises_the_session(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
+def test_sigkill_loses_only_the_frame_being_written(tmp_path: Path) -> None:
+    """SIGKILL mid-segment: of the frames each stream's timestamp table held just before the kill (each row is
+    written after its frame went to the muxer), all but the one being muxed are in the session, and every one
+    decodes. Counted in frames, not seconds: the simulated Kinect renders at a few frames per second, fewer
+    when other processes take the CPU, so the age of its last frame says nothing about the writer."""
     out = tmp_path / "kill"
     proc = _start_recording(out)
     try:
         _wait_for_frames(out, proc, 70)
         time.sleep(0.4)  # mid-segment
-        killed_ns = time.monotonic_ns()
+        written = {t.name.removesuffix(".ts.csv"): t.read_text(encoding="utf-8").count("\n") - 1 for t in (out / "streams").glob("*.ts.csv")}
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         proc.kill()
     session = open_session(out)
     assert not session.complete and session.status == "recording"
+    assert set(written) == set(session.streams)
     for name in session.streams:
         ts = session.timestamps(name)
-        assert killed_ns - ts.host_time_ns[-1] <= 1.0 * NS, (name, (killed_ns - ts.host_time_ns[-1]) / NS)
+        assert written[name] > 10 and len(ts) >= written[name] - 1, (name, written[name], len(ts))
         assert len(list(session.frames(name))) == len(ts)
 
 

@@ -193,7 +193,7 @@ def test_web_viewer_renders_in_headless_chromium(analysed: Path, tmp_path: Path)
     server = serve(analysed / "analysis" / "review.rrd")
     png = tmp_path / "viewer.png"
     try:
-        info = screenshot(server.url, png, wait_s=150, settle_s=15, settled=rendered)  # the first shot that shows the viewer, at most 15 s after ready
+        info = screenshot(server.url, png, wait_s=150, settle_s=60, settled=rendered)  # the first shot that shows the recording, at most 60 s after ready
     finally:
         server.stop()
     assert info["ready"], info

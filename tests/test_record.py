@@ -72,9 +72,13 @@ def test_sim_source_records_a_complete_session(tmp_path: Path, cli) -> None:
     session = open_session(out)
     assert set(session.streams) == {"kinect", "kinect_depth", "left", "right"}
     meta = json.loads((out / "session.json").read_text())
-    for spec in meta["streams"]:  # the renderer's speed sets how many frames are written; every period is written or counted missed
+    for spec in meta["streams"]:  # the renderer's speed (the CPU's load) sets how many frames are written
         assert session.frame_count(spec["name"]) == spec["frames_written"] >= 5, spec
-        assert spec["frames_written"] + spec["frames_missed"] >= 0.8 * 3 * 30, spec
+        ts = session.timestamps(spec["name"])
+        times = ts.device_time_ns if ts.device_valid.all() else ts.host_time_ns
+        periods = round(int(times[-1] - times[0]) * 30 / 1e9) + 1  # every period from the stream's first frame to its last
+        assert abs(spec["frames_written"] + spec["frames_dropped"] + spec["frames_missed"] - periods) <= 2, (periods, spec)  # written, dropped or missed
+        assert (int(ts.host_time_ns[-1]) - int(ts.host_time_ns[0])) / 1e9 < 3.0 + 0.5, spec  # and none came after the duration
     kinect = next(s for s in meta["streams"] if s["name"] == "kinect")
     assert kinect["clock"]["pairs"] == kinect["frames_written"]
     assert meta["stop_reason"] == "duration reached"

@@ -73,7 +73,7 @@ def test_sim_source_records_a_complete_session(tmp_path: Path, cli) -> None:
     assert set(session.streams) == {"kinect", "kinect_depth", "left", "right"}
     meta = json.loads((out / "session.json").read_text())
     for spec in meta["streams"]:  # the renderer's speed (the CPU's load) sets how many frames are written
-        assert session.frame_count(spec["name"]) == spec["frames_written"] >= 5, spec
+        assert session.frame_count(spec["name"]) == spec["frames_written"] >= 2, spec
         ts = session.timestamps(spec["name"])
         times = ts.device_time_ns if ts.device_valid.all() else ts.host_time_ns
         periods = round(int(times[-1] - times[0]) * 30 / 1e9) + 1  # every period from the stream's first frame to its last
@@ -382,7 +382,8 @@ def test_sigkill_loses_only_the_frame_being_written(tmp_path: Path) -> None:
     assert set(written) == set(session.streams)
     for name in session.streams:
         ts = session.timestamps(name)
-        assert written[name] > 10 and len(ts) >= written[name] - 1, (name, written[name], len(ts))
+        assert written[name] >= 2, (name, written[name])  # a loaded CPU renders the simulated Kinect at a frame or two a second
+        assert len(ts) >= written[name] - 1, (name, written[name], len(ts))
         assert len(list(session.frames(name))) == len(ts)
 
 

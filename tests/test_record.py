@@ -62,10 +62,9 @@ def quick(**kw) -> RecordOptions:
 
 @pytest.mark.slow
 def test_sim_source_records_a_complete_session(tmp_path: Path, cli) -> None:
-    out = tmp_path / "sim"
-    r = subprocess.run(
-        [*ASMCHECK, "record", str(out), "--source", "sim", "--duration", "3", "--no-guidance"], capture_output=True, text=True, cwd=tmp_path, timeout=120
-    )
+    out, duration_s = tmp_path / "sim", 3
+    cmd = [*ASMCHECK, "record", str(out), "--source", "sim", "--duration", str(duration_s), "--no-guidance"]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert r.returncode == 0, r.stderr
     info = cli("info", out)
     assert info.exit_code == 0 and "status    complete" in info.stdout
@@ -76,9 +75,9 @@ def test_sim_source_records_a_complete_session(tmp_path: Path, cli) -> None:
         assert session.frame_count(spec["name"]) == spec["frames_written"] >= 2, spec
         ts = session.timestamps(spec["name"])
         times = ts.device_time_ns if ts.device_valid.all() else ts.host_time_ns
-        periods = round(int(times[-1] - times[0]) * 30 / 1e9) + 1  # every period from the stream's first frame to its last
+        periods = round(int(times[-1] - times[0]) * spec["fps"] / NS) + 1  # every period from the stream's first frame to its last
         assert abs(spec["frames_written"] + spec["frames_dropped"] + spec["frames_missed"] - periods) <= 2, (periods, spec)  # written, dropped or missed
-        assert (int(ts.host_time_ns[-1]) - int(ts.host_time_ns[0])) / 1e9 < 3.0 + 0.5, spec  # and none came after the duration
+        assert (int(ts.host_time_ns[-1]) - int(ts.host_time_ns[0])) / NS < duration_s + 0.5, spec  # and none came after the duration
     kinect = next(s for s in meta["streams"] if s["name"] == "kinect")
     assert kinect["clock"]["pairs"] == kinect["frames_written"]
     assert meta["stop_reason"] == "duration reached"
@@ -332,11 +331,16 @@ def _start_recording(out: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
+def _rows(ts: Path) -> int:
+    """Frames a stream's timestamp table holds so far (its complete lines after the header)."""
+    return ts.read_text(encoding="utf-8").count("\n") - 1
+
+
 def _wait_for_frames(out: Path, proc: subprocess.Popen, rows: int, timeout_s: float = 90.0) -> None:
     ts = out / "streams" / "left.ts.csv"
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if ts.exists() and ts.read_text().count("\n") > rows:
+        if ts.exists() and _rows(ts) >= rows:
             return
         if proc.poll() is not None:
             raise AssertionError(f"recorder exited early: {proc.communicate()[1]}")
@@ -372,7 +376,7 @@ def test_sigkill_loses_only_the_frame_being_written(tmp_path: Path) -> None:
     try:
         _wait_for_frames(out, proc, 70)
         time.sleep(0.4)  # mid-segment
-        written = {t.name.removesuffix(".ts.csv"): t.read_text(encoding="utf-8").count("\n") - 1 for t in (out / "streams").glob("*.ts.csv")}
+        written = {t.name.removesuffix(".ts.csv"): _rows(t) for t in (out / "streams").glob("*.ts.csv")}
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:

@@ -108,6 +108,8 @@ def test_training_learns_and_the_saved_model_scores_the_same(tmp_path: Path) -> 
     cfg = dataclasses.replace(ModelConfig(), epochs=4, pairs_per_epoch=256, d_model=32, ff=64)
     result = train(train_m, val_m, cfg, seed=0)
     assert result.val["accuracy"] >= 0.9 and len(result.history) == 4
+    # the last epoch's weights are kept, at the pair head's decision boundary: nothing is chosen on validation pairs
+    assert result.threshold == 0.5 and result.val == {k.removeprefix("val_"): v for k, v in result.history[-1].items() if k.startswith("val_")}
     save_model(tmp_path / "m", result)
     with pytest.raises(AsmcheckError, match="not empty"):
         save_model(tmp_path / "m", result)

@@ -4,8 +4,9 @@
     pairing, so the same sequences and people appear on both sides (optimistic by construction);
 (b) the honest one: subject-disjoint, training pairs only from the training subjects, test pairs
     only from the test subjects.
-Every table row reports accuracy and F1 at a threshold chosen on validation pairs only, and ROC-AUC;
-the DTW baseline runs on the same test pairs with its threshold also chosen on validation pairs.
+Every table row reports accuracy and F1 at a threshold fixed before the test pairs are seen, and
+ROC-AUC: the model's own (:data:`analysis.similarity.model.DECISION_THRESHOLD`); the DTW baseline
+runs on the same test pairs with its threshold chosen on validation pairs.
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator, model_validator
 
 from analysis.model_checks import check_fits, read_state_dict, schema_problem, shapes
-from analysis.similarity.features import THESIS_NORMALISATION, Normalisation, batch_features, best_threshold, draw_pairs, fill_gaps, pair_metrics, resample
+from analysis.similarity.features import THESIS_NORMALISATION, Normalisation, batch_features, draw_pairs, fill_gaps, pair_metrics, resample
 from analysis.similarity.motion_data import Motion, add_fusion_noise
 from recorder.errors import AsmcheckError, ModelError
 from recorder.file_reading import read_json_object
@@ -32,6 +32,11 @@ logger = logging.getLogger(__name__)
 
 WEIGHTS = "model.safetensors"
 CONFIG = "model.json"
+
+#: a trained model's threshold: the pair head's decision boundary, since it learns from balanced same
+#: and different pairs (a threshold fitted to validation pairs of the training people carried over
+#: worse to people it never saw)
+DECISION_THRESHOLD = 0.5
 
 
 @dataclass(frozen=True)
@@ -169,8 +174,11 @@ def train(
     init: dict | None = None,
 ) -> TrainResult:
     """Train on pairs drawn afresh every epoch from ``train_motions`` (or the fixed ``train_pairs``,
-    rows ``i, j, same``); validate on a fixed balanced pair set of ``val_motions`` (or ``val_pairs``)
-    each epoch, keep the best epoch's weights, choose the threshold on the validation pairs.
+    rows ``i, j, same``) for ``config.epochs`` epochs of a cosine learning rate, and keep the last
+    epoch's weights; the threshold is :data:`DECISION_THRESHOLD`. A fixed balanced pair set of
+    ``val_motions`` (or ``val_pairs``) is scored at it after every epoch (``history``) and the last
+    epoch's figures are ``val``: validation chooses nothing, since pairs of the training people say
+    little about a new person (docs/experiments.md, "Similarity: the last epoch at the threshold 0.5").
 
     ``init``: a state dict to start from (fine-tuning a trained model on other data); tensors whose
     shape differs (the action-class head of another label set) keep their fresh initialisation."""
@@ -197,7 +205,7 @@ def train(
     vpairs = val_pairs
     labels = np.array([class_of[m.action] for m in train_motions])
     clean = batch_features(train_motions, norm)
-    best, best_state, history = -1.0, None, []
+    history = []
     t0 = time.perf_counter()
     steps, step_time = 0, 0.0
     for epoch in range(config.epochs):
@@ -233,16 +241,12 @@ def train(
         f = _embed(net, vx, vm)
         scores = _pair_scores(net, f[vpairs[:, 0]], f[vpairs[:, 1]])
         net.to(device)
-        th = best_threshold(scores, vpairs[:, 2])
-        m = pair_metrics(scores, vpairs[:, 2], th)
+        m = pair_metrics(scores, vpairs[:, 2], DECISION_THRESHOLD)
         history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), **{f"val_{k}": v for k, v in m.items()}})
-        if m["accuracy"] > best:
-            best, best_state, best_th, best_m = m["accuracy"], {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}, th, m
         if progress is not None:
             progress(epoch + 1, config.epochs, history[-1])
-    net.load_state_dict(best_state)
     net.cpu().eval()
-    return TrainResult(net, config, best_th, best_m, history, time.perf_counter() - t0, 1000 * step_time / max(1, steps), actions)
+    return TrainResult(net, config, DECISION_THRESHOLD, m, history, time.perf_counter() - t0, 1000 * step_time / max(1, steps), actions)
 
 
 def score_pairs(network, motions: Sequence[Motion], pairs: np.ndarray, norm: Normalisation) -> np.ndarray:
@@ -359,8 +363,8 @@ CALIBRATION = "calibration.json"
 
 def calibrated_threshold(folder: Path) -> tuple[float, Path]:
     """A model folder's calibrated threshold and the file it came from: ``calibration.json`` (written from
-    ``asmcheck eval score`` on labelled analysed sessions) where present, else the threshold chosen on its
-    validation pairs (``model.json``)."""
+    ``asmcheck eval score`` on labelled analysed sessions) where present, else the model's own threshold
+    (``model.json``)."""
     folder = Path(folder)
     source = folder / CALIBRATION if (folder / CALIBRATION).is_file() else folder / CONFIG
     try:

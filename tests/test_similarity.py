@@ -134,6 +134,8 @@ def test_train_and_eval_similarity_commands(tmp_path: Path, cli) -> None:
     r = cli("bench", "similarity", "--model", tmp_path / "model", "--data", f"fpha:{tmp_path / 'fpha'}", "--pairs", "40")
     assert r.exit_code == 0, r.output
     assert r.stdout.splitlines()[-1].startswith("similarity: ") and "DTW baseline" in r.stdout
+    r = cli("train", "similarity", "--data", f"fpha:{tmp_path / 'fpha'}", "--out", tmp_path / "none", "--epochs", "0")
+    assert r.exit_code == 2 and "--epochs" in r.output and not (tmp_path / "none").exists()  # a model is its last epoch: at least one
     r = cli("eval", "similarity", "--data", f"fpha:{tmp_path / 'nowhere'}")
     assert isinstance(r.exception, AsmcheckError) and str(r.exception) == f"{tmp_path / 'nowhere'}: not a folder"
 

@@ -188,7 +188,7 @@ SeedOpt = Annotated[int, typer.Option(help="Seed of the pair draws and of traini
 _CONFIG_HELP = "default (asmcheck's, chosen by measurement) or thesis (d_model 128, 8 heads, 100 frames, no augmentation)."
 ConfigOpt = Annotated[SimilarityConfig, typer.Option("--config", help=_CONFIG_HELP)]
 OptionalConfigOpt = Annotated[SimilarityConfig | None, typer.Option("--config", help=_CONFIG_HELP, show_default=False)]
-EpochsOpt = Annotated[int | None, typer.Option(help="Training epochs (default: the configuration's).", show_default=False)]
+EpochsOpt = Annotated[int | None, typer.Option(min=1, help="Training epochs (default: the configuration's).", show_default=False)]
 
 # --- several values after one flag -------------------------------------------------------------
 

@@ -110,6 +110,8 @@ def test_training_learns_and_the_saved_model_scores_the_same(tmp_path: Path) -> 
     assert result.val["accuracy"] >= 0.9 and len(result.history) == 4
     # the last epoch's weights are kept, at the pair head's decision boundary: nothing is chosen on validation pairs
     assert result.threshold == 0.5 and result.val == {k.removeprefix("val_"): v for k, v in result.history[-1].items() if k.startswith("val_")}
+    with pytest.raises(ValueError, match="at least 1"):
+        train(train_m, val_m, dataclasses.replace(cfg, epochs=0), seed=0)
     save_model(tmp_path / "m", result)
     with pytest.raises(AsmcheckError, match="not empty"):
         save_model(tmp_path / "m", result)

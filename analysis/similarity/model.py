@@ -182,6 +182,8 @@ def train(
 
     ``init``: a state dict to start from (fine-tuning a trained model on other data); tensors whose
     shape differs (the action-class head of another label set) keep their fresh initialisation."""
+    if config.epochs < 1:
+        raise ValueError(f"config.epochs: expected at least 1 (the model is the last epoch's), got {config.epochs}")
     torch = _torch()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)

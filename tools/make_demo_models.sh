@@ -16,18 +16,24 @@
 #    other thirteen (`asmcheck eval score`), written to calibration.json beside the model.
 # Results vary slightly from run to run (thread scheduling in training); docs/benchmarks.md gives the
 # figures of the shipped model.
+#
+# STAGES=asmcheck/models/stages bash tools/make_demo_models.sh WORKDIR skips step 1, analyses with that stage
+# classifier and packages the similarity model alone (about 80 minutes).
 set -euo pipefail
 WORK=${1:?usage: make_demo_models.sh WORKDIR}
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 A="$HERE/.venv/bin/asmcheck"
+STAGES=${STAGES:+$(cd "$STAGES" && pwd)}
 mkdir -p "$WORK" && cd "$WORK"
 K=(--set settings.keypoints.detection_confidence=0.3 --set settings.keypoints.presence_confidence=0.2 --set settings.keypoints.tracking_confidence=0.2)
 sim() { [ -f "$1/session.json" ] || "$A" simulate "$1" --seed "$2" --operator "$3" --deviation "$4" --scale 0.5 --fps 10; }
 
-for i in $(seq 0 11); do sim "s$i" $((40 + i)) "$i" none; done
-[ -f stages/manifest.json ] || "$A" train stages --sessions s0 s1 s2 s3 s4 s6 s7 s8 s9 s10 s11 s5 --mode group --out stages
-[ -f single/manifest.json ] || "$A" train stages --sessions s0 s1 s2 s3 s4 s6 s7 s8 s9 s10 s11 s5 --mode single --imgsz 96 --epochs 10 --out single
-G=(--set "settings.stages.models=\"$WORK/single\"")
+if [ -z "$STAGES" ]; then
+  for i in $(seq 0 11); do sim "s$i" $((40 + i)) "$i" none; done
+  [ -f stages/manifest.json ] || "$A" train stages --sessions s0 s1 s2 s3 s4 s6 s7 s8 s9 s10 s11 s5 --mode group --out stages
+  [ -f single/manifest.json ] || "$A" train stages --sessions s0 s1 s2 s3 s4 s6 s7 s8 s9 s10 s11 s5 --mode single --imgsz 96 --epochs 10 --out single
+fi
+G=(--set "settings.stages.models=\"${STAGES:-$WORK/single}\"")
 analyze() { "$A" analyze "$1" --jobs 2 "${K[@]}" "${G[@]}" || [ $? -eq 1 ]; }  # a folder's exit code is 1 when a verdict is FAIL
 
 for x in "ft-a 2 202" "ft-b 3 404"; do
@@ -58,4 +64,4 @@ cal = {"threshold": th, "accuracy": acc, "roc_auc": auc, "actions": n, "how": ho
 print(f"wrote {work / 'model' / 'calibration.json'}: threshold {th}")
 EOF
 # into the package: the similarity model as it is, the stage classifier's weights in float16 (half the size)
-"$HERE/.venv/bin/python" "$HERE/tools/package_demo_models.py" "$WORK" "$HERE/asmcheck/models"
+"$HERE/.venv/bin/python" "$HERE/tools/package_demo_models.py" "$WORK" "$HERE/asmcheck/models" ${STAGES:+--similarity-only}

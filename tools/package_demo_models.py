@@ -5,21 +5,24 @@
 
 from __future__ import annotations
 
+import argparse
 import shutil
-import sys
 from pathlib import Path
 
 import torch
 
 
 def main() -> None:
-    if len(sys.argv) < 3 or sys.argv[3:] not in ([], ["--similarity-only"]):
-        sys.exit("usage: package_demo_models.py WORKDIR DEST [--similarity-only]")
-    work, dest = Path(sys.argv[1]), Path(sys.argv[2])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("work", type=Path, help="WORKDIR of tools/make_demo_models.sh")
+    parser.add_argument("dest", type=Path, help="the package's models folder, e.g. asmcheck/models")
+    parser.add_argument("--similarity-only", action="store_true", help="copy the similarity model alone (the stage classifier was not trained)")
+    args = parser.parse_args()
+    work, dest = args.work, args.dest
     (dest / "similarity").mkdir(parents=True, exist_ok=True)
     for name in ("model.safetensors", "model.json", "calibration.json"):
         shutil.copy(work / "model" / name, dest / "similarity" / name)
-    if sys.argv[3:] == ["--similarity-only"]:
+    if args.similarity_only:
         print(f"wrote {dest / 'similarity'}")
         return
     (dest / "stages").mkdir(parents=True, exist_ok=True)

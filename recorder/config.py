@@ -166,6 +166,13 @@ class ScoreSettings:
         min=0.0,
         max=1.0,
     )
+    duration_bound: float = _setting(
+        0.75,
+        "an action fails as done too quickly when it took less than this share of the template's time at the operator's pace (the session's "
+        "median over its actions), or less than the lower bound the template's good repetitions give at settings.score.false_alarm_rate; 0: no duration check",
+        min=0.0,
+        max=1.0,
+    )
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ import rerun as rr
 from review import layout
 from review.log import time_columns
 
-KIND_ORDER = {"stage": 0, "action": 1, "similarity": 2, "not scored": 3}  # structural reasons first, for reports without ranks
+KIND_ORDER = {"stage": 0, "action": 1, "similarity": 2, "duration": 3, "not scored": 4}  # structural reasons first, for reports without ranks
 PASSED_COLOUR, FAILED_COLOUR, THRESHOLD_COLOUR = (60, 190, 90), (230, 60, 60), (160, 160, 160, 110)
 
 
@@ -54,13 +54,17 @@ def verdict_markdown(report: dict, reasons: Sequence[dict], time_s: np.ndarray, 
         lines.append("Every check passed: the stages went in order, every action was found once and matched the template.")
     rows = (scores or {}).get("actions", [])
     if rows:
-        lines += ["", "## Actions", "", "| action | time | similarity | threshold | |", "|---|---:|---:|---:|---|"]
+        lines += ["", "## Actions", "", "| action | time | similarity | threshold | duration at the pace | |", "|---|---:|---:|---:|---:|---|"]
         for r in rows:
             sim = "–" if r["similarity"] is None else f"{r['similarity']:.3f}"
-            mark = "pass" if r["passed"] else f"**FAIL** {r['reason']}"
+            marks = [] if r["passed"] else [r["reason"]]
+            if not r.get("duration_passed", True):
+                marks.append(f"too quick: under the bound {r['duration_bound']:.2f}")
+            mark = "**FAIL** " + "; ".join(marks) if marks else "pass"
             span = f"{time_s[r['start_set']]:.1f}–{time_s[min(r['end_set'], len(time_s) - 1)]:.1f} s"
             threshold = "–" if r.get("threshold") is None else f"{r['threshold']:.3g}"
-            lines.append(f"| {r['action']} {r['name']} | {span} | {sim} | {threshold} | {mark} |")
+            pace = "–" if r.get("duration_ratio") is None else f"{r['duration_ratio']:.2f}"
+            lines.append(f"| {r['action']} {r['name']} | {span} | {sim} | {threshold} | {pace} | {mark} |")
     damaged = report.get("damaged", [])
     if damaged:
         lines += ["", f"Given without the frames of {len(damaged)} damaged segment{'s' if len(damaged) != 1 else ''}: " + ", ".join(d["file"] for d in damaged)]

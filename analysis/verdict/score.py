@@ -15,7 +15,9 @@ repetitions (:mod:`analysis.verdict.thresholds`), stored with the template and r
 when the model or a setting changed since. An action whose hand was fused in fewer than
 ``settings.score.min_hand_share`` of its frame sets (a frame set has the hand when most of its joints
 are fused: :func:`~analysis.similarity.motion_data.hand_frames`), or with a joint fused in none of them,
-is *not scored*: it cannot pass, and the report says why. Output ``analysis/scores.json``.
+is *not scored*: it cannot pass, and the report says why. Each action's duration is also checked
+against the template's at the operator's pace (:mod:`analysis.verdict.durations`): ``duration_passed``
+is false for an action done in much less time. Output ``analysis/scores.json``.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.pipeline.context import StepContext, read_output_json
 from analysis.similarity.motion_data import Motion, comparable_cuts, fused_count, unfused_joints
 from analysis.verdict import actions as actions_step
+from analysis.verdict.durations import check_durations, duration_bound
 from analysis.verdict.templates import Template, load_template, store_thresholds
 from analysis.verdict.thresholds import ActionThreshold, combine, from_record, matches, template_thresholds
 from recorder.config import Procedure
@@ -128,6 +131,9 @@ def score_actions(procedure: Procedure, acts: dict, X: np.ndarray, template: Tem
                 passed=passed,
                 reason="" if passed else f"similarity {s:.3g} to the template is below the threshold {th:.3g} ({rows[r]['threshold_source']})",
             )
+    durations = check_durations(acts, template, duration_bound(template, settings.false_alarm_rate, settings.duration_bound))
+    for row in rows:
+        row.update(durations.get(row["action"], {"duration_ratio": None, "duration_passed": True}))
     return rows
 
 
@@ -217,8 +223,18 @@ def run(ctx: StepContext) -> list[str]:
     for r in rows:
         sim = "-" if r["similarity"] is None else f"{r['similarity']:.2f}"
         verdict = "pass" if r["passed"] else ("NOT SCORED " if not r["scored"] else "FAIL ") + r["reason"]
+        if not r["duration_passed"]:
+            verdict += "; FAIL " + duration_reason(r)
         lines.append(f"action {r['action']} ({r['name']}): similarity {sim}  {verdict}")
     return lines
+
+
+def duration_reason(row: dict) -> str:
+    """Why a score row failed the duration check, for the terminal and the report."""
+    return (
+        f"took {row['duration_s']:.1f} s, {row['duration_ratio']:.2f} of the template's {row['template_s']:.1f} s at the operator's pace "
+        f"(bound {row['duration_bound']:.2f}): part of the action may have been left out"
+    )
 
 
 def read_scores(session_path: Path) -> dict:

@@ -75,6 +75,16 @@ def leave_one_out(matrix: np.ndarray, how: str) -> np.ndarray:
     return np.array([float(combine(r[np.isfinite(r)], how)) for r in rows if np.isfinite(r).any()])
 
 
+def lower_prediction_bound(x: np.ndarray, rate: float) -> float:
+    """``(n,)`` values, n >= 2 -> the lower one-sided prediction bound that a fresh draw of their (normal)
+    distribution falls below with probability ``rate``: ``mean - t(1 - rate; n - 1) * sd * sqrt(1 + 1 / n)``."""
+    from scipy.stats import t as student_t
+
+    x = np.asarray(x, float)
+    n = len(x)
+    return float(x.mean() - student_t.ppf(1 - rate, n - 1) * x.std(ddof=1) * np.sqrt(1 + 1 / n))
+
+
 def loo_thresholds(loo: Mapping[int, np.ndarray], rate: float, floor: float) -> dict[int, ActionThreshold]:
     """Per action, the threshold from the repetitions' leave-one-out similarities (see the module docstring).
 
@@ -87,15 +97,12 @@ def loo_thresholds(loo: Mapping[int, np.ndarray], rate: float, floor: float) -> 
     floor
         The lowest threshold, the model's calibrated one.
     """
-    from scipy.stats import t as student_t
-
     out = {a: ActionThreshold(floor, "floor", tuple(float(x) for x in v)) for a, v in loo.items()}
     usable = [a for a, v in loo.items() if len(v) >= 2]
     if not usable:
         return out
     x = logit(np.concatenate([np.asarray(loo[a], float) for a in usable]))
-    n = len(x)
-    bound = float(x.mean() - student_t.ppf(1 - rate, n - 1) * x.std(ddof=1) * np.sqrt(1 + 1 / n))
+    bound = lower_prediction_bound(x, rate)
     th = float(1 / (1 + np.exp(-bound)))
     source = "leave-one-out" if th > floor else "floor"
     for a in usable:

@@ -2,14 +2,16 @@
 
 A session passes only if the stages went 1 -> N in order (forward one stage at a time, no
 backward step, the last stage reached), the actions step found every action once, in order and
-done where it should be, and every action's similarity to the template passed (an action not
-scored, for too little hand data, cannot pass). Each failure names the stage or action and why,
+done where it should be, every action's similarity to the template passed (an action not
+scored, for too little hand data, cannot pass), and no action was done in much less time than the
+template's at the operator's pace (the duration check). Each failure names the stage or action and why,
 with its ``category`` (:data:`CATEGORIES`), its ``rank`` (structural reasons first, then the
-motion, then what was not scored; by time within each), its ``set_index`` (the frame set it happened at)
-and ``time_s``, and its ``evidence`` (the
-stage changes around a jump, the areas visited and when, the similarity with its threshold). Output ``analysis/report.json``; ``asmcheck analyze`` exits 0 on a
-pass and 1 on a fail. The report lists the damaged segments the steps read past (``damaged``: file,
-stream, the frames it holds and those lost), whose frames the verdict was given without.
+motion, then what was not scored; by time within each), its ``set_index`` (the frame set it
+happened at) and ``time_s``, and its ``evidence`` (the stage changes around a jump, the areas
+visited and when, the similarity with its threshold, the duration with the template's). Output
+``analysis/report.json``; ``asmcheck analyze`` exits 0 on a pass and 1 on a fail. The report lists
+the damaged segments the steps read past (``damaged``: file, stream, the frames it holds and those
+lost), whose frames the verdict was given without.
 """
 
 from __future__ import annotations
@@ -121,7 +123,8 @@ def action_failures(acts: dict, time_s: np.ndarray) -> list[dict]:
 
 
 def score_failures(scores: dict, time_s: np.ndarray) -> list[dict]:
-    """Actions whose similarity to the template did not pass, and those not scored, with the similarity and its threshold."""
+    """Actions whose similarity to the template did not pass, those not scored, with the similarity and its
+    threshold, and those done too quickly (the duration check), with their duration against the template's."""
     out = []
     for r in scores.get("actions", []):
         if r["passed"]:
@@ -138,6 +141,21 @@ def score_failures(scores: dict, time_s: np.ndarray) -> list[dict]:
                 "time_s": _at(time_s, r["start_set"]),
                 "reason": f"action {r['action']} ({r['name']}): {r['reason']}",
                 "evidence": evidence,
+            }
+        )
+    for r in scores.get("actions", []):
+        if r.get("duration_passed", True):
+            continue
+        evidence = {k: r.get(k) for k in ("duration_s", "template_s", "duration_ratio", "duration_bound")}
+        out.append(
+            {
+                "kind": "duration",
+                "category": "motion",
+                "action": r["action"],
+                "set_index": min(int(r["start_set"]), len(time_s) - 1),
+                "time_s": _at(time_s, r["start_set"]),
+                "reason": f"action {r['action']} ({r['name']}): {score_step.duration_reason(r)}",
+                "evidence": evidence | {"start_s": round(_at(time_s, r["start_set"]), 3), "end_s": round(_at(time_s, r["end_set"]), 3)},
             }
         )
     return out
@@ -165,7 +183,7 @@ def decide(procedure: Procedure, transitions: list[dict], acts: dict, scores: di
                 "similarity": r.get("similarity"),
                 "threshold": r.get("threshold"),
                 "scored": bool(r.get("scored", r.get("similarity") is not None)),
-                "passed": bool(r.get("passed", False)) and not act.get("flags"),
+                "passed": bool(r.get("passed", False)) and r.get("duration_passed", True) and not act.get("flags"),
             }
         )
     return {"verdict": "fail" if failures else "pass", "failures": failures, "actions": actions}
@@ -218,7 +236,7 @@ def explains(deviation: dict, failure: dict) -> bool:
     skip-stage (action k never done): a stage jump, stage never reached, or an action check on k or
     a later action (every later part is fetched one action early, the last one never completes); swap-order (k and k+1): an action check on k or k+1;
     rework (action k redone): a backward stage step, or action k repeated; wrong-motion (action k):
-    action k's similarity; incomplete: the last stage never reached or the last action never completed.
+    action k's similarity or its duration; incomplete: the last stage never reached or the last action never completed.
     """
     mode, k = deviation.get("mode"), int(deviation.get("action", 0))
     kind, reason = failure.get("kind"), failure.get("reason", "")
@@ -230,7 +248,7 @@ def explains(deviation: dict, failure: dict) -> bool:
     if mode == "rework":
         return (kind == "stage" and "went back" in reason) or (kind == "action" and action == k and "repeated" in reason)
     if mode == "wrong-motion":
-        return kind == "similarity" and action == k
+        return kind in ("similarity", "duration") and action == k
     if mode == "incomplete":
         return (kind == "stage" and "never reached" in reason) or (kind == "action" and action == k and "never completed" in reason)
     return False

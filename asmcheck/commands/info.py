@@ -110,6 +110,7 @@ def _describe_configuration(procedure: Path | None, rig: Path | None, settings: 
 
 def _template_lines(proc) -> list[str]:
     """The procedure's template: its repetitions and each action's threshold (where stored), or why there is none."""
+    from analysis.verdict.durations import describe_bound, duration_bound
     from analysis.verdict.templates import load_template, template_dir
     from analysis.verdict.thresholds import describe
 
@@ -122,7 +123,9 @@ def _template_lines(proc) -> list[str]:
     lines = [f"template: {template.folder}, {len(template.repetitions)} repetition(s): {', '.join(str(r.session) for r in template.repetitions)}"]
     if proc.settings.score.threshold is not None:
         lines.append(f"  thresholds: settings.score.threshold {proc.settings.score.threshold:g} for every action (the template's are not used)")
+    score = proc.settings.score
+    durations = describe_bound(duration_bound(template, score.false_alarm_rate, score.duration_bound), len(template.repetitions), score.false_alarm_rate)
     if template.thresholds is None:
         lines.append("  thresholds: none stored (registered without settings.score.model); the score step computes them from the repetitions")
-        return lines
-    return lines + describe(template.thresholds)
+        return [*lines, durations]
+    return [*lines, *describe(template.thresholds), durations]

@@ -4,6 +4,7 @@ a slower operator is not failed for being slow; the verdict names the action and
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -99,3 +100,29 @@ def test_the_verdict_names_a_quick_action_and_a_wrong_motion_explains_it() -> No
     assert check_against_truth(report, [{"mode": "wrong-motion", "action": 5}])["matches"]
     assert not check_against_truth(report, [{"mode": "rework", "action": 5}])["matches"]
     assert not check_against_truth(report, [])["matches"]
+
+
+def test_info_shows_the_bound_and_says_when_stored_thresholds_are_stale(tmp_path: Path, cli) -> None:
+    """A template whose thresholds were stored for other weights: `asmcheck info` says the score step computes them again."""
+    from analysis.verdict.templates import TEMPLATE, slug
+    from recorder.config import load_procedure
+
+    folder = tmp_path / slug(load_procedure().name)
+    folder.mkdir()
+    D = np.stack([SECONDS, 1.1 * SECONDS, 0.9 * SECONDS * np.array([1, 1.3, 1, 0.8, 1])])
+    reps = [{"session": f"s{i}", "actions": [{"action": a, "name": f"a{a}", "start_set": 0, "end_set": 2, **t} for a, t in r.actions.items()]}
+            for i, r in enumerate(_template(D).repetitions)]  # fmt: skip
+    record = {"fingerprint": "other", "floor": 0.1, "repetitions": 3, "false_alarm_rate": 0.01, "combine": "median",
+              "actions": {str(a): {"threshold": 0.1, "source": "floor", "loo": [0.9, 0.9, 0.9]} for a in range(1, 6)}}  # fmt: skip
+    (folder / TEMPLATE).write_text(json.dumps({"procedure": "p", "repetitions": reps, "thresholds": record}))
+    np.savez(folder / "actions.npz", **{f"rep{i}_action_{a}": np.zeros((3, 21, 3)) for i in range(3) for a in range(1, 6)})
+    model = Path(__file__).parents[1] / "asmcheck" / "models" / "similarity"
+    result = cli("info", "--set", f'templates.dir="{tmp_path}"', "--set", f'settings.score.model="{model}"')
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
+    (stored,) = [x for x in lines if x.startswith("  thresholds: from 3 good repetitions")]
+    assert stored.endswith("stored for other weights or settings: the score step computes them again (`asmcheck template add --force` stores new ones)")
+    bound = duration_bound(_template(D), 0.01, 0.75)
+    assert bound.source == "leave-one-out" and bound.bound < 0.75
+    expected = f"an action fails below {bound.bound:.3g} of the template's time at the operator's pace (from 3 good repetitions at a false-alarm rate of 0.01)"
+    assert f"  duration check: {expected}" in lines

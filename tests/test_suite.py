@@ -91,7 +91,8 @@ def test_eval_verdicts_on_a_hand_made_set(tmp_path: Path, cli) -> None:
     jump = {"kind": "stage", "category": "missing", "stage": 2, "reason": "stage jumped 1 -> 3 at 4.0 s: stage 2 skipped"}
     _session(tmp_path, "none-000", None, "pass", [])
     _session(tmp_path, "none-001", None, "fail", [_sim(2, 0.01)])  # a false alarm: a correct session failed on action 2
-    sims = [{"action": a, "similarity": 0.02 if a == 3 else 0.95, "scored": True} for a in range(1, 6)]
+    pace = {1: 0.9, 2: 1.1, 3: 0.6, 4: 1.0, 5: 1.0}  # action 3 also done too quickly
+    sims = [{"action": a, "similarity": 0.02 if a == 3 else 0.95, "scored": True, "duration_ratio": q, "duration_passed": q >= 0.75} for a, q in pace.items()]
     _session(tmp_path, "wrong-motion-000", wrong, "fail", [_sim(3, 0.02), _sim(1, 0.03)], sims)  # caught, with one false reason on action 1
     _session(tmp_path, "skip-stage-000", skip, "pass", [])  # missed
     _session(tmp_path, "skip-stage-001", skip, "fail", [jump])  # caught
@@ -107,6 +108,8 @@ def test_eval_verdicts_on_a_hand_made_set(tmp_path: Path, cli) -> None:
     assert "  false alarms: 0.125 of 16 correct actions, 0.500 of 2 correct sessions" in lines
     assert "  reason precision: 0.500 of 4 reasons explained by the truth" in lines
     assert "    correct actions     [0, 0, 0, 0, 0, 0, 0, 0, 0, 16]" in lines and "    wrong-motion actions [1, 0, 0, 0, 0, 0, 0, 0, 0, 0]" in lines
+    assert "    correct actions      0.900 to 1.100 over 4, 0 under the bound" in lines
+    assert "    wrong-motion actions 0.600 to 0.600 over 1, 1 under the bound" in lines
     assert "  wrong verdicts: 2" in lines
     assert "      1. [motion] action 2 (x): similarity 0.01 below (not explained by the truth)" in lines
     data = json.loads(cli("eval", "verdicts", "--sessions", tmp_path, "--json").stdout)

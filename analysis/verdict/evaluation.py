@@ -10,6 +10,8 @@ Per session the verdict (``analysis/report.json``) is set against its truth (``g
   a false alarm when any reason names it; a correct session is a false alarm when it fails;
 - the precision of reasons: reasons a deviation explains / all reasons;
 - the similarity's histogram over correct and wrong-motion actions, and the actions not scored;
+- the range of the actions' duration at the operator's pace (the duration check), correct and
+  wrong-motion, and how many fell under the bound;
 - every wrong verdict with its reasons.
 """
 
@@ -54,9 +56,15 @@ def session_outcome(path: Path, n_actions: int) -> dict:
     named = {f.get("action") for f in report["failures"]}
     wrong = {int(d["action"]) for d in deviations if d.get("mode") == "wrong-motion"}
     sims = {"correct": [], "wrong": []}
+    durations = {"correct": [], "wrong": []}  # (ratio, passed)
     for a in report.get("actions", []):
-        if a.get("similarity") is not None and a["action"] not in deviant - wrong:
-            sims["wrong" if a["action"] in wrong else "correct"].append(float(a["similarity"]))
+        if a["action"] in deviant - wrong:
+            continue
+        kind = "wrong" if a["action"] in wrong else "correct"
+        if a.get("similarity") is not None:
+            sims[kind].append(float(a["similarity"]))
+        if a.get("duration_ratio") is not None:
+            durations[kind].append((float(a["duration_ratio"]), bool(a["duration_passed"])))
     return {
         "session": path.name,
         "path": str(path),
@@ -72,6 +80,7 @@ def session_outcome(path: Path, n_actions: int) -> dict:
         "false_alarm_actions": sorted(a for a in correct if a in named),
         "not_scored": sorted(a["action"] for a in report.get("actions", []) if not a.get("scored", a.get("similarity") is not None)),
         "similarities": sims,
+        "durations": durations,
     }
 
 
@@ -96,6 +105,7 @@ def summarise(outcomes: Sequence[dict]) -> dict:
     n_reasons = sum(len(o["explained"]) + len(o["unexplained"]) for o in outcomes)
     n_explained = sum(len(o["explained"]) for o in outcomes)
     sims = {k: np.array([s for o in outcomes for s in o["similarities"][k]]) for k in ("correct", "wrong")}
+    durations = {k: [d for o in outcomes for d in o.get("durations", {}).get(k, [])] for k in ("correct", "wrong")}
     return {
         "sessions": n,
         "verdict_accuracy": _share(sum(o["matches"] for o in outcomes), n),
@@ -109,6 +119,10 @@ def summarise(outcomes: Sequence[dict]) -> dict:
         "reason_precision": _share(n_explained, n_reasons),
         "not_scored_actions": sum(len(o["not_scored"]) for o in outcomes),
         "similarity_histogram": {"edges": BINS.round(2).tolist(), **{k: np.histogram(v, BINS)[0].tolist() for k, v in sims.items()}},
+        "duration_ratio": {
+            k: {"actions": len(v), "min": min(r for r, _ in v), "max": max(r for r, _ in v), "under_bound": sum(not ok for _, ok in v)} if v else None
+            for k, v in durations.items()
+        },
         "wrong_verdicts": [o for o in outcomes if not o["matches"]],
     }
 
@@ -120,6 +134,12 @@ def evaluate_suite(paths: Sequence[Path], n_actions: int) -> dict:
 
 def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.3f}"
+
+
+def _durations(d: dict | None) -> str:
+    if d is None:
+        return "none measured"
+    return f"{d['min']:.3f} to {d['max']:.3f} over {d['actions']}, {d['under_bound']} under the bound"
 
 
 def summary_lines(s: dict) -> list[str]:
@@ -144,6 +164,8 @@ def summary_lines(s: dict) -> list[str]:
         "  similarity histogram (bins of 0.1 from 0 to 1):",
         f"    correct actions     {s['similarity_histogram']['correct']}",
         f"    wrong-motion actions {s['similarity_histogram']['wrong']}",
+        "  duration at the operator's pace (the duration check):",
+        *(f"    {label:<20} {_durations(s['duration_ratio'][k])}" for k, label in (("correct", "correct actions"), ("wrong", "wrong-motion actions"))),
         f"  wrong verdicts: {len(s['wrong_verdicts'])}",
     ]
     for o in s["wrong_verdicts"]:

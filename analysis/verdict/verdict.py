@@ -183,6 +183,8 @@ def decide(procedure: Procedure, transitions: list[dict], acts: dict, scores: di
                 "similarity": r.get("similarity"),
                 "threshold": r.get("threshold"),
                 "scored": bool(r.get("scored", r.get("similarity") is not None)),
+                "duration_ratio": r.get("duration_ratio"),
+                "duration_passed": bool(r.get("duration_passed", True)),
                 "passed": bool(r.get("passed", False)) and r.get("duration_passed", True) and not act.get("flags"),
             }
         )

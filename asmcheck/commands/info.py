@@ -111,8 +111,9 @@ def _describe_configuration(procedure: Path | None, rig: Path | None, settings: 
 def _template_lines(proc) -> list[str]:
     """The procedure's template: its repetitions and each action's threshold (where stored), or why there is none."""
     from analysis.verdict.durations import describe_bound, duration_bound
+    from analysis.verdict.score import model_identity
     from analysis.verdict.templates import load_template, template_dir
-    from analysis.verdict.thresholds import describe
+    from analysis.verdict.thresholds import describe, matches
 
     try:
         template = load_template(proc)
@@ -128,4 +129,7 @@ def _template_lines(proc) -> list[str]:
     if template.thresholds is None:
         lines.append("  thresholds: none stored (registered without settings.score.model); the score step computes them from the repetitions")
         return [*lines, durations]
-    return [*lines, *describe(template.thresholds), durations]
+    stored = describe(template.thresholds)
+    if score.model and Path(score.model).is_dir() and not matches(template.thresholds, score, model_identity(Path(score.model))):
+        stored[0] += "; stored for other weights or settings: the score step computes them again (`asmcheck template add --force` stores new ones)"
+    return [*lines, *stored, durations]

@@ -124,5 +124,6 @@ def test_info_shows_the_bound_and_says_when_stored_thresholds_are_stale(tmp_path
     assert stored.endswith("stored for other weights or settings: the score step computes them again (`asmcheck template add --force` stores new ones)")
     bound = duration_bound(_template(D), 0.01, 0.75)
     assert bound.source == "leave-one-out" and bound.bound < 0.75
-    expected = f"an action fails below {bound.bound:.3g} of the template's time at the operator's pace (from 3 good repetitions at a false-alarm rate of 0.01)"
+    how = f"from 3 good repetitions at a false-alarm rate of 0.01; their leave-one-out ratios {min(bound.loo):.2f}-{max(bound.loo):.2f}"
+    expected = f"an action fails below {bound.bound:.3g} of the template's time at the operator's pace ({how})"
     assert f"  duration check: {expected}" in lines

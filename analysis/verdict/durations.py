@@ -14,9 +14,9 @@ template's good repetitions the way the similarity's threshold does
 (leave-one-out, pooled over the actions) on the log scale give the lower one-sided prediction bound
 at ``settings.score.false_alarm_rate``. A few repetitions of one performer vary less than new
 operators do, so the bound is never above ``settings.score.duration_bound`` (the cap; 0 turns the
-check off). A template of one repetition takes the cap. A slow action is not failed: hesitation
-and a second look make correct work slower, and the stage timeline cuts an action's end where
-the next part is fetched.
+check off). A template of fewer than three repetitions takes the cap. A slow action is not
+failed: hesitation and a second look make correct work slower, and an action's cut runs long
+where its stage change is read late.
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ from analysis.verdict.thresholds import lower_prediction_bound
 
 @dataclass(frozen=True)
 class DurationBound:
-    """The lowest pace-relative duration an action may take (``leave-one-out`` or ``cap``), and the
-    repetitions' leave-one-out ratios it came from."""
+    """The lowest pace-relative duration an action may take, where it came from (``leave-one-out``,
+    ``cap`` or ``off``), and the repetitions' leave-one-out ratios."""
 
     bound: float
     source: str
@@ -120,4 +120,6 @@ def describe_bound(bound: DurationBound, k: int, rate: float) -> str:
     if bound.source == "off":
         return "  duration check: off (settings.score.duration_bound = 0)"
     how = f"from {k} good repetitions at a false-alarm rate of {rate:g}" if bound.source == "leave-one-out" else "the cap, settings.score.duration_bound"
+    if bound.loo:
+        how += f"; their leave-one-out ratios {min(bound.loo):.2f}-{max(bound.loo):.2f}"
     return f"  duration check: an action fails below {bound.bound:.3g} of the template's time at the operator's pace ({how})"

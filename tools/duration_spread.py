@@ -8,7 +8,7 @@ under the bound is a false alarm. Printed per pair of subjects: the bound from t
 (uncapped), the false-alarm share at the bound the score step uses (never above the cap) and at the
 cap alone.
 
-    .venv/bin/python tools/duration_bound_fpha.py ../shared/data/fpha --subjects Subject_1 Subject_2 Subject_3
+    .venv/bin/python tools/duration_spread.py ../shared/data/fpha --subjects Subject_1 Subject_2 Subject_3
 """
 
 from __future__ import annotations

@@ -127,37 +127,31 @@ def score_failures(scores: dict, time_s: np.ndarray) -> list[dict]:
     threshold, and those done too quickly (the duration check), with their duration against the template's."""
     out = []
     for r in scores.get("actions", []):
-        if r["passed"]:
-            continue
-        scored = r.get("scored", r.get("similarity") is not None)
-        keys = ("similarity", "per_repetition", "threshold", "threshold_source", "hand_share")
-        evidence = {k: r.get(k) for k in keys} | {"start_s": round(_at(time_s, r["start_set"]), 3), "end_s": round(_at(time_s, r["end_set"]), 3)}
-        out.append(
-            {
-                "kind": "similarity" if scored else "not scored",
-                "category": "motion" if scored else "not scored",
-                "action": r["action"],
-                "set_index": min(int(r["start_set"]), len(time_s) - 1),
-                "time_s": _at(time_s, r["start_set"]),
-                "reason": f"action {r['action']} ({r['name']}): {r['reason']}",
-                "evidence": evidence,
-            }
-        )
-    for r in scores.get("actions", []):
-        if r.get("duration_passed", True):
-            continue
-        evidence = {k: r.get(k) for k in ("duration_s", "template_s", "duration_ratio", "duration_bound")}
-        out.append(
-            {
-                "kind": "duration",
-                "category": "motion",
-                "action": r["action"],
-                "set_index": min(int(r["start_set"]), len(time_s) - 1),
-                "time_s": _at(time_s, r["start_set"]),
-                "reason": f"action {r['action']} ({r['name']}): {score_step.duration_reason(r)}",
-                "evidence": evidence | {"start_s": round(_at(time_s, r["start_set"]), 3), "end_s": round(_at(time_s, r["end_set"]), 3)},
-            }
-        )
+        where = {"action": r["action"], "set_index": min(int(r["start_set"]), len(time_s) - 1), "time_s": _at(time_s, r["start_set"])}
+        span = {"start_s": round(_at(time_s, r["start_set"]), 3), "end_s": round(_at(time_s, r["end_set"]), 3)}
+        if not r["passed"]:
+            scored = r.get("scored", r.get("similarity") is not None)
+            keys = ("similarity", "per_repetition", "threshold", "threshold_source", "hand_share")
+            out.append(
+                {
+                    "kind": "similarity" if scored else "not scored",
+                    "category": "motion" if scored else "not scored",
+                    **where,
+                    "reason": f"action {r['action']} ({r['name']}): {r['reason']}",
+                    "evidence": {k: r.get(k) for k in keys} | span,
+                }
+            )
+        if not r.get("duration_passed", True):
+            keys = ("duration_s", "template_s", "duration_ratio", "duration_bound")
+            out.append(
+                {
+                    "kind": "duration",
+                    "category": "motion",
+                    **where,
+                    "reason": f"action {r['action']} ({r['name']}): {score_step.duration_reason(r)}",
+                    "evidence": {k: r.get(k) for k in keys} | span,
+                }
+            )
     return out
 
 

@@ -404,6 +404,17 @@ def test_reasons_are_ordered_structural_first_and_placed() -> None:
     text = verdict_markdown(report, rows, np.arange(50) / 10.0, None)
     assert text.splitlines()[0] == "# Verdict: FAIL" and "| 1.2 s | 12 | similarity | action 2 (b): similarity 0.20 |" in text
     assert verdict_markdown({"verdict": "pass"}, [], np.arange(5.0), None).startswith("# Verdict: PASS")
+    scores = {
+        "actions": [
+            {"action": 1, "name": "a", "start_set": 0, "end_set": 10, "similarity": 0.95, "threshold": 0.4, "passed": True,
+             "duration_ratio": 1.02, "duration_passed": True},
+            {"action": 2, "name": "b", "start_set": 12, "end_set": 20, "similarity": 0.97, "threshold": 0.4, "passed": True,
+             "duration_ratio": 0.6, "duration_bound": 0.75, "duration_passed": False},
+        ]
+    }  # fmt: skip
+    table = verdict_markdown(report, rows, np.arange(50) / 10.0, scores).splitlines()
+    assert "| 1 a | 0.0–1.0 s | 0.950 | 0.4 | 1.02 | pass |" in table
+    assert "| 2 b | 1.2–2.0 s | 0.970 | 0.4 | 0.60 | **FAIL** too quick: under the bound 0.75 |" in table
 
 
 @pytest.mark.slow

@@ -9,8 +9,9 @@
 A full queue drops the frame (counted per stream) instead of stalling the capture; a slow disk
 therefore costs frames, never the other streams. The session is written per the SESSION contract
 (``recorder.session``): a SIGKILL loses at most what sat in the queues (``queue_s``) and the last
-frame being muxed. A source that fails mid-session is reported, its gap recorded, and the other
-streams go on; a source missing at start is an error before anything is written.
+two frames of a stream (Matroska's muxer holds the newest packet back until the next one). A
+source that fails mid-session is reported, its gap recorded, and the other streams go on; a
+source missing at start is an error before anything is written.
 
 The options are :mod:`recorder.record_options`, the writer thread :mod:`recorder.stream_writer`,
 the operator's keys at a terminal :mod:`recorder.terminal_keys`.

@@ -102,3 +102,17 @@ def test_first_visit_in_a_window_shorter_than_the_dwell():
 
     assert first_visit(np.zeros(0, bool), 3) is None and first_visit(np.ones(2, bool), 3) is None
     assert first_visit(np.array([False, True, True, True]), 3) == 1
+
+
+def test_a_pass_over_another_bin_is_not_a_visit_a_dwell_is() -> None:
+    """At 10 frame sets a second, the palm over bin 2 for 0.4 s before it reaches bin 1 is a pass on the way;
+    for 0.6 s it is a visit to action 2's area before action 1's own."""
+    from assembly_fakes import above
+
+    def flags_with_bin_2(frames: int) -> list[str]:
+        palm = correct_palm()
+        palm[2 : 2 + frames] = above(2)
+        return segment_actions(PROC, forward(ENDS), palm, TIME_NS)["actions"][0]["flags"]
+
+    assert flags_with_bin_2(4) == []
+    assert flags_with_bin_2(6) == ["hand went to area 2 (action 2's part) before area 1"]

@@ -33,7 +33,7 @@ from recorder.config import Procedure, WorkArea
 
 OUTPUT = "actions.json"
 PALM = [0, 5, 9, 13, 17]
-VISIT_DWELL_S = 0.3  # a visit to a work area: the palm in its box for at least this long
+VISIT_DWELL_S = 0.5  # a visit to a work area: the palm in its box for at least this long (docs/experiments.md)
 
 
 def area_sequence(procedure: Procedure, palm: np.ndarray) -> np.ndarray:

@@ -105,3 +105,22 @@ def test_tiny_onboard_end_to_end(cli, tmp_path: Path):
     assert analysed.exit_code in (0, 1), (analysed.stdout, analysed.exception)  # a verdict, PASS or FAIL (0.2-scale hands are rarely fused)
     report = json.loads((held_out / "analysis" / "report.json").read_text(encoding="utf-8"))
     assert report["verdict"] in ("pass", "fail") and report["verdict"] == ("pass" if analysed.exit_code == 0 else "fail")
+
+
+def test_the_trials_stop_while_the_settings_put_back_still_fit_the_budget():
+    import optuna
+
+    from analysis.onboard.tuning import HAND_KEYS, stop_in_time
+
+    now = [0.0]
+
+    def objective(trial) -> float:
+        now[0] += 10.0  # every trial takes 10 s
+        return trial.suggest_float("x", 0.0, 1.0)
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    study.optimize(objective, n_trials=50, callbacks=[stop_in_time(0.0, 120.0, len(HAND_KEYS), clock=lambda: now[0])])
+    # after 6 trials, one more and a scoring for each of the 5 hand settings end at 120 s; after 7 they would not
+    assert len(HAND_KEYS) == 5 and len(study.trials) == 7
+    assert now[0] + 10.0 * len(HAND_KEYS) <= 120.0

@@ -12,7 +12,8 @@ A few tuning sessions leave many settings without effect (a timeline already rig
 ``N_stable``), and the best trial then carries whatever values TPE drew for them. So each setting
 of the best trial is put back to the procedure's own value, one at a time in :data:`SPACE` order,
 wherever that does not lower the objective (:func:`keep_what_matters`): a tuned value stays only
-where the tuning sessions show it helps.
+where the tuning sessions show it helps. Each hand setting put back is scored again, about as long as
+a trial, so with a time budget the trials stop while those still fit (:func:`stop_in_time`).
 """
 
 from __future__ import annotations
@@ -139,6 +140,22 @@ def keep_what_matters(
     return values, current, tried
 
 
+def stop_in_time(start: float, budget_s: float, reserve: int, clock: Callable[[], float] = time.perf_counter) -> Callable[[Any, Any], None]:
+    """An optuna callback that stops the study after a trial when one more trial and ``reserve`` further
+    scorings, each as long as the mean trial of this run, would end more than ``budget_s`` seconds after
+    ``start`` (a ``clock`` reading, s). The callback is made just before the trials start."""
+    first, done = clock(), 0
+
+    def callback(study: Any, trial: Any) -> None:
+        nonlocal done
+        done += 1
+        now = clock()
+        if now - start + (now - first) / done * (1 + reserve) > budget_s:
+            study.stop()
+
+    return callback
+
+
 def caches_for(sessions: Sequence[Path], procedure: Procedure, procedure_path: Path | None, models: Path, workers: int | None = None) -> list[StageCache]:
     """Every session's stage-model predictions on every frame set (:func:`analysis.onboard.measure.stage_cache`)."""
     loaded = StageModels(models)
@@ -172,7 +189,7 @@ def tune(
     """Search :data:`SPACE` on ``sessions`` (see the module docstring); return the best values and the study's record.
 
     ``trials``: the study's total (a resumed study runs only those still missing); ``budget_s``:
-    no trial starts after this many seconds.
+    the seconds the tuning may take, the caches and the settings put back included (:func:`stop_in_time`).
     """
     if not sessions:
         raise AsmcheckError(None, "tune: no sessions to tune on")
@@ -200,7 +217,8 @@ def tune(
     left = trials - len(done)
     if left > 0:
         timeout = None if budget_s is None else max(1.0, budget_s - (time.perf_counter() - start))
-        study.optimize(objective, n_trials=left, timeout=timeout, catch=())
+        callbacks = [] if budget_s is None else [stop_in_time(start, budget_s, len(HAND_KEYS))]
+        study.optimize(objective, n_trials=left, timeout=timeout, catch=(), callbacks=callbacks)
     best = study.best_trial
     first = next(t for t in study.trials if t.number == 0)
     values, kept, tried = keep_what_matters(

@@ -15,7 +15,12 @@ SIMILARITY_MODEL = Path(__file__).resolve().parents[1] / "models" / "similarity"
 
 BudgetOpt = Annotated[
     str | None,
-    typer.Option("--budget", help="Time budget, e.g. 30m, 1h, 900s: no tuning trial starts after it (default: none).", show_default=False),
+    typer.Option(
+        "--budget",
+        help="Time budget, e.g. 30m, 1h, 900s. The tuning ends within it (onboard: within 60% of what the stage training leaves of it): "
+        "its trials stop while the settings put back after them still fit (default: none).",
+        show_default=False,
+    ),
 ]
 TrialsOpt = Annotated[int, typer.Option("--trials", min=1, help="Optuna trials of the study in all (a resumed study runs those still missing).")]
 

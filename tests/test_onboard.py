@@ -118,7 +118,6 @@ def test_the_trials_stop_while_the_settings_put_back_still_fit_the_budget():
         now[0] += 10.0  # every trial takes 10 s
         return trial.suggest_float("x", 0.0, 1.0)
 
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     study.optimize(objective, n_trials=50, callbacks=[stop_in_time(0.0, 120.0, len(HAND_KEYS), clock=lambda: now[0])])
     # after 6 trials, one more and a scoring for each of the 5 hand settings end at 120 s; after 7 they would not

@@ -102,8 +102,9 @@ class SegmentedVideoWriter:
     fmt
         Size, rate and codec.
     segment_frames
-        Frames per segment; a crash loses at most the frames of the open segment that had not
-        reached the disk.
+        Frames per segment. A segment is closed and fsynced when full; a crash leaves the open
+        one (``.part``) readable up to the frame before the newest, which the muxer still holds.
+        Up to a segment of frames may still be in the OS's cache, not on the disk, when the power fails.
     """
 
     def __init__(self, folder: Path, stem: str, fmt: VideoFormat, segment_frames: int) -> None:
@@ -125,9 +126,12 @@ class SegmentedVideoWriter:
     def _open_segment(self) -> None:
         index = self.frames_written // self.segment_frames
         self._part = self.folder / (segment_name(self.stem, index) + ".part")
-        # flush_packets: every packet reaches the file as it is muxed, so a killed writer leaves the
-        # open segment readable up to its last frame (without it Matroska keeps the cluster in memory).
-        self._container = av.open(str(self._part), mode="w", format="matroska", options={"flush_packets": "1"})
+        # A killed writer leaves the open segment readable up to the frame before its last one. Matroska
+        # keeps its open cluster in memory and writes it out when a packet starts the next cluster:
+        # cluster_size_limit 0 starts one at every packet (by default only at a keyframe once the
+        # cluster holds 4 KiB, so small frames or H.264's inter frames piled up in memory), and
+        # flush_packets sends each written cluster to the file at once.
+        self._container = av.open(str(self._part), mode="w", format="matroska", options={"flush_packets": "1", "cluster_size_limit": "0"})
         rate = round(self.fmt.fps) if float(self.fmt.fps).is_integer() else self.fmt.fps
         stream = self._container.add_stream(self.fmt.codec, rate=rate)
         stream.width = self.fmt.width
@@ -138,7 +142,9 @@ class SegmentedVideoWriter:
             cc.qscale = True
             cc.global_quality = self.fmt.quality * _FF_QP2LAMBDA
         elif self.fmt.codec == "h264":
-            cc.options = {"crf": str(self.fmt.quality), "preset": "veryfast", "g": str(self.segment_frames)}
+            # zerolatency: no lookahead or B-frames, so each frame's packet leaves the encoder with it (else
+            # about a dozen frames wait in x264 and a crash loses them)
+            cc.options = {"crf": str(self.fmt.quality), "preset": "veryfast", "tune": "zerolatency", "g": str(self.segment_frames)}
         elif self.fmt.codec == "ffv1":
             cc.options = {"level": "3", "g": "1", "slicecrc": "1"}
         self._stream = stream

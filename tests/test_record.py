@@ -368,11 +368,11 @@ def test_sigterm_finalises_the_session(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_sigkill_loses_only_the_last_frames_written(tmp_path: Path) -> None:
     """SIGKILL mid-segment: of the frames each stream's timestamp table held just before the kill (each row is
-    written after its frame went to the muxer), all but the last two are in the session, and every one decodes.
-    Matroska's muxer writes a packet only when the next one arrives, so the newest frame is in memory; on a
-    loaded CPU a second one has been seen missing (1 run in 4-8 with two busy processes beside it). Counted
-    in frames, not seconds: the simulated Kinect renders at a few frames per second, fewer when other
-    processes take the CPU, so the age of its last frame says nothing about the writer."""
+    written after its frame went to the muxer), all but the last one are in the session, and every one decodes.
+    Matroska's muxer writes a packet out only when the next one arrives, so the newest frame is in memory
+    (:func:`test_session.test_a_killed_writer_loses_only_its_newest_frame`). Counted in frames, not seconds:
+    the simulated Kinect renders at a few frames per second, fewer when other processes take the CPU, so the
+    age of its last frame says nothing about the writer."""
     out = tmp_path / "kill"
     proc = _start_recording(out)
     try:
@@ -389,7 +389,7 @@ def test_sigkill_loses_only_the_last_frames_written(tmp_path: Path) -> None:
     for name in session.streams:
         ts = session.timestamps(name)
         assert written[name] >= 2, (name, written[name])  # a loaded CPU renders the simulated Kinect at a frame or two a second
-        assert len(ts) >= written[name] - 2, (name, written[name], len(ts))
+        assert len(ts) >= written[name] - 1, (name, written[name], len(ts))
         assert len(list(session.frames(name))) == len(ts)
 
 

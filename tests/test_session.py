@@ -191,6 +191,34 @@ def test_sigkill_leaves_a_readable_incomplete_session(tmp_path: Path) -> None:
                 assert abs(float(frame.mean()) - colour_frame(info.spec, i).mean()) < 2.0
 
 
+_KILLED_WRITER = textwrap.dedent(
+    """
+    import os, sys
+    import numpy as np
+    from recorder.video import SegmentedVideoWriter, VideoFormat
+    codec, n = sys.argv[2], int(sys.argv[3])
+    fmt = VideoFormat(64, 48, 30.0, codec)
+    writer = SegmentedVideoWriter(sys.argv[1], "s", fmt, 100)
+    for i in range(n):
+        writer.write(np.full(fmt.frame_shape, 10 * i, fmt.frame_dtype))
+    os._exit(0)  # as a kill: nothing closed or flushed
+    """
+)
+
+
+@pytest.mark.parametrize("codec", ["mjpeg", "h264", "ffv1"])
+def test_a_killed_writer_loses_only_its_newest_frame(tmp_path: Path, codec: str) -> None:
+    """Frames of under a kilobyte (Matroska's default keeps a cluster in memory until it holds 4 KiB, H.264's
+    encoder a dozen frames): all but the newest of 12 are in the open segment, each the frame written."""
+    from recorder.video import VideoFormat, decode_segment
+
+    subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(tmp_path), codec, "12"], cwd=REPO, check=True, timeout=60)
+    (part,) = tmp_path.glob("s-000000.mkv.part")
+    frames = list(decode_segment(part, VideoFormat(64, 48, 30.0, codec), tolerant=True))
+    assert len(frames) == 11
+    assert [round(float(f.mean()) / 10) for f in frames] == list(range(11))
+
+
 def test_jpeg_pictures_are_muxed_as_they_came(tmp_path: Path) -> None:
     import cv2
 

@@ -67,8 +67,9 @@ class Observer(Protocol):
 
 
 def estimated_bytes_per_s(specs: Sequence[StreamSpec]) -> float:
-    """A generous estimate of the disk rate of some streams (MJPEG ~0.25 B/px, FFV1 depth ~0.6 B/px)."""
-    per_px = {"mjpeg": 0.25, "h264": 0.05, "ffv1": 0.6}
+    """A generous estimate of the disk rate of some streams (MJPEG ~0.25 B/px, H.264 ~0.15 B/px at the default
+    quality, as the recorder encodes it without lookahead: 0.148 on simulated frames; FFV1 depth ~0.6 B/px)."""
+    per_px = {"mjpeg": 0.25, "h264": 0.15, "ffv1": 0.6}
     return float(sum(s.width * s.height * per_px[s.codec] * s.fps for s in specs))
 
 

@@ -107,19 +107,59 @@ def test_tiny_onboard_end_to_end(cli, tmp_path: Path):
     assert report["verdict"] in ("pass", "fail") and report["verdict"] == ("pass" if analysed.exit_code == 0 else "fail")
 
 
-def test_the_trials_stop_while_the_settings_put_back_still_fit_the_budget():
+def test_the_trials_stop_while_the_best_trials_scorings_still_fit_the_budget():
     import optuna
 
-    from analysis.onboard.tuning import HAND_KEYS, stop_in_time
+    from analysis.onboard.tuning import HAND_KEYS, current_values, stop_in_time
 
+    own = current_values(load_procedure())
+    changed = {**own, **{k: own[k] + 0.01 for k in HAND_KEYS}}  # every hand setting changed: 5 scorings to put them back
+
+    def run(best_changes: bool) -> tuple[int, float]:
+        now = [0.0]
+
+        def objective(trial) -> float:
+            now[0] += 10.0  # every trial takes 10 s
+            trial.set_user_attr("values", own if trial.number == 0 else changed)
+            x = trial.suggest_float("x", 0.0, 1.0)
+            return 2.0 + x if (trial.number == 0) != best_changes else x  # the procedure's own (trial 0) stays best, or is beaten
+
+        study = optuna.create_study(direction="maximize", sampler=optuna.samplers.RandomSampler(seed=0))
+        study.optimize(objective, n_trials=50, callbacks=[stop_in_time(0.0, 120.0, own, clock=lambda: now[0])])
+        return len(study.trials), now[0]
+
+    # the best is the procedure's own: nothing to score again, the trials go on while one more fits
+    assert run(best_changes=False) == (12, 120.0)
+    # the best changed all 5 hand settings: after 6 trials, one more and 5 scorings end at 120 s; after 7 they would not
+    trials, at = run(best_changes=True)
+    assert len(HAND_KEYS) == 5 and trials == 7 and at + 10.0 * len(HAND_KEYS) <= 120.0
+
+
+def test_a_hand_setting_whose_scoring_no_longer_fits_keeps_its_tuned_value(monkeypatch):
+    import analysis.onboard.tuning as tuning
+
+    own = tuning.current_values(load_procedure())
     now = [0.0]
 
-    def objective(trial) -> float:
-        now[0] += 10.0  # every trial takes 10 s
-        return trial.suggest_float("x", 0.0, 1.0)
+    def fake_coverage(caches, procedure_path, values, workers=None):  # 10 s a scoring; no setting matters
+        now[0] += 10.0
+        return [1.0]
 
-    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
-    study.optimize(objective, n_trials=50, callbacks=[stop_in_time(0.0, 120.0, len(HAND_KEYS), clock=lambda: now[0])])
-    # after 6 trials, one more and a scoring for each of the 5 hand settings end at 120 s; after 7 they would not
-    assert len(HAND_KEYS) == 5 and len(study.trials) == 7
-    assert now[0] + 10.0 * len(HAND_KEYS) <= 120.0
+    monkeypatch.setattr(tuning, "coverage_scores", fake_coverage)
+    monkeypatch.setattr(tuning, "timeline_scores", lambda caches, procedure, values: [1.0])
+    best = {**own, **{k: own[k] + 0.01 for k in tuning.HAND_KEYS}, "stages.n_stable": own["stages.n_stable"] + 1}
+    said = []
+    values, _, tried = tuning.keep_what_matters(
+        [], load_procedure(), None, best, tuning.Score(1.0, 1.0), own, said.append, deadline=25.0, scoring_s=10.0, clock=lambda: now[0]
+    )  # fmt: skip
+    first_two = tuning.HAND_KEYS[:2]  # scored at 0-10 s and 10-20 s; a third would end at 30 s, after the deadline
+    assert [k for k, t in tried.items() if t["put_back"]] == [*first_two, "stages.n_stable"]  # a stage setting needs no hand scoring
+    for key in tuning.HAND_KEYS[2:]:
+        assert tried[key] == {"tuned": best[key], "objective_with_own": None, "put_back": False} and values[key] == best[key]
+    assert now[0] == 20.0 and sum("the budget ran out" in line for line in said) == 3
+    from analysis.onboard.station import report_text
+
+    tune = {"values": values, "objective": 1.0, "trials": 3, "study": {"name": "s", "storage": "t.sqlite3"}, "put_back": tried}
+    tune |= {"defaults": {"values": own, "objective": 0.9}, "best_trial": {"number": 2, "objective": 1.0}}
+    text = report_text({"phases": {"tune": {**tune, "seconds": 30.0}}, "split": {"tune": ["r1"]}}, Path("procedure.toml"))
+    assert f"settings.{tuning.HAND_KEYS[2]} (not tried: the budget ran out)" in text and f"- put back: settings.{first_two[0]}" in text

@@ -12,8 +12,10 @@ A few tuning sessions leave many settings without effect (a timeline already rig
 ``N_stable``), and the best trial then carries whatever values TPE drew for them. So each setting
 of the best trial is put back to the procedure's own value, one at a time in :data:`SPACE` order,
 wherever that does not lower the objective (:func:`keep_what_matters`): a tuned value stays only
-where the tuning sessions show it helps. Each hand setting put back is scored again, about as long as
-a trial, so with a time budget the trials stop while those still fit (:func:`stop_in_time`).
+where the tuning sessions show it helps. Each hand setting tried so is scored again, about as long as
+a trial. With a time budget the trials stop while one more and the scorings of the best trial's hand
+settings still fit (:func:`stop_in_time`), and a hand setting whose scoring would no longer fit keeps
+its tuned value untried (the best trial's value, which the tuning sessions chose).
 """
 
 from __future__ import annotations
@@ -118,15 +120,24 @@ def keep_what_matters(
     own: dict[str, Any],
     say: Callable[[str], None] = logger.info,
     workers: int | None = None,
+    deadline: float | None = None,
+    scoring_s: float = 0.0,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> tuple[dict[str, Any], Score, dict[str, dict[str, Any]]]:
     """``best`` with each setting put back to ``own`` (the procedure's value) where the objective on the
-    cached sessions does not drop; returns the values, their score, and per setting tried its tuned
-    value, the objective with the procedure's own, and whether it was put back."""
+    cached sessions does not drop; returns the values, their score, and per setting the best trial
+    changed its tuned value, the objective with the procedure's own (``None``: not scored) and whether
+    it was put back. With a ``deadline`` (a ``clock`` reading, s), a hand setting is scored again only
+    while a scoring of ``scoring_s`` seconds still ends before it; otherwise its tuned value stays."""
     values, current, tried = dict(best), best_score, {}
     for key in SPACE:
         if values[key] == own[key]:
             continue
         candidate = {**values, key: own[key]}
+        if key in HAND_KEYS and deadline is not None and clock() + scoring_s > deadline:
+            tried[key] = {"tuned": values[key], "objective_with_own": None, "put_back": False}
+            say(f"  settings.{key}: {values[key]!r} kept, not scored with the procedure's own {own[key]!r} (the budget ran out)")
+            continue
         if key in STAGE_KEYS:  # the hand steps do not read it: only the timeline is scored again
             result = Score(float(np.nanmean(timeline_scores(caches, procedure, candidate))), current.hand_coverage)
         else:  # a hand setting: the stage timeline stays
@@ -140,16 +151,25 @@ def keep_what_matters(
     return values, current, tried
 
 
-def stop_in_time(start: float, budget_s: float, reserve: int, clock: Callable[[], float] = time.perf_counter) -> Callable[[Any, Any], None]:
-    """An optuna callback that stops the study after a trial when one more trial and ``reserve`` further
-    scorings, each as long as the mean trial of this run, would end more than ``budget_s`` seconds after
-    ``start`` (a ``clock`` reading, s). The callback is made just before the trials start."""
+def hand_changes(values: dict[str, Any], own: dict[str, Any]) -> int:
+    """How many hand settings (:data:`HAND_KEYS`) of ``values`` differ from ``own``: the scorings that
+    :func:`keep_what_matters` runs for them."""
+    return sum(values[k] != own[k] for k in HAND_KEYS)
+
+
+def stop_in_time(start: float, budget_s: float, own: dict[str, Any], clock: Callable[[], float] = time.perf_counter) -> Callable[[Any, Any], None]:
+    """An optuna callback that stops the study after a trial when one more trial and a scoring of each
+    hand setting the best trial so far changed from ``own`` (:func:`hand_changes`), each as long as the
+    mean trial of this run, would end more than ``budget_s`` seconds after ``start`` (a ``clock``
+    reading, s). The callback is made just before the trials start. (A later best may change more:
+    :func:`keep_what_matters` then scores only those that still fit.)"""
     first, done = clock(), 0
 
     def callback(study: Any, trial: Any) -> None:
         nonlocal done
         done += 1
         now = clock()
+        reserve = hand_changes(study.best_trial.user_attrs["values"], own)
         if now - start + (now - first) / done * (1 + reserve) > budget_s:
             study.stop()
 
@@ -214,16 +234,19 @@ def tune(
         say(f"  trial {trial.number}: timeline accuracy {result.timeline_accuracy:.4f}, hand coverage {result.hand_coverage:.4f}")
         return result.objective
 
+    own = current_values(procedure)
     left = trials - len(done)
     if left > 0:
         timeout = None if budget_s is None else max(1.0, budget_s - (time.perf_counter() - start))
-        callbacks = [] if budget_s is None else [stop_in_time(start, budget_s, len(HAND_KEYS))]
+        callbacks = [] if budget_s is None else [stop_in_time(start, budget_s, own)]
         study.optimize(objective, n_trials=left, timeout=timeout, catch=(), callbacks=callbacks)
     best = study.best_trial
     first = next(t for t in study.trials if t.number == 0)
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    scoring_s = float(np.median([(t.datetime_complete - t.datetime_start).total_seconds() for t in complete]))  # a scoring: about a trial
     values, kept, tried = keep_what_matters(
         caches, procedure, procedure_path, best.user_attrs["values"], Score(best.user_attrs["timeline_accuracy"], best.user_attrs["hand_coverage"]),
-        current_values(procedure), say, workers,
+        own, say, workers, deadline=None if budget_s is None else start + budget_s, scoring_s=scoring_s,
     )  # fmt: skip
     return {
         "values": values,

@@ -18,7 +18,7 @@ BudgetOpt = Annotated[
     typer.Option(
         "--budget",
         help="Time budget, e.g. 30m, 1h, 900s. The tuning ends within it (onboard: within 60% of what the stage training leaves of it): "
-        "its trials stop while the settings put back after them still fit (default: none).",
+        "its trials stop while one more and the best trial's settings put back after them still fit (default: none).",
         show_default=False,
     ),
 ]

@@ -239,6 +239,11 @@ def _fmt(v: Any) -> str:
     return f"{v:.4f}" if isinstance(v, float) and math.isfinite(v) else str(v)
 
 
+def _kept_because(objective_with_own: float | None) -> str:
+    """Why a tuned setting stayed: the objective with the procedure's own value, or none scored in the budget."""
+    return "not tried: the budget ran out" if objective_with_own is None else f"{_fmt(objective_with_own)} with the procedure's own"
+
+
 def report_text(state: dict[str, Any], procedure_path: Path) -> str:
     """``report.md``: the split, every phase's time, the tuned settings beside the procedure's own, and the figures."""
     ph, split_ = state["phases"], state["split"]
@@ -271,9 +276,7 @@ def report_text(state: dict[str, Any], procedure_path: Path) -> str:
     tried = tuned.get("put_back", {})
     if tried:
         back = [f"settings.{k} (the best trial's {_fmt(t['tuned'])})" for k, t in tried.items() if t["put_back"]]
-        with_own = {k: t["objective_with_own"] for k, t in tried.items()}
-        why = {k: "not tried: the budget ran out" if v is None else f"{_fmt(v)} with the procedure's own" for k, v in with_own.items()}
-        kept = [f"settings.{k} ({why[k]})" for k, t in tried.items() if not t["put_back"]]
+        kept = [f"settings.{k} ({_kept_because(t['objective_with_own'])})" for k, t in tried.items() if not t["put_back"]]
         lines += [
             "",
             f"Each setting the best trial (number {tuned['best_trial']['number']}, objective {_fmt(tuned['best_trial']['objective'])}) changed was put back "

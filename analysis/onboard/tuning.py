@@ -256,7 +256,7 @@ def tune(
         "best_trial": {"number": best.number, "objective": best.value, "values": best.user_attrs["values"]},
         "put_back": tried,
         "defaults": {"objective": first.value, **first.user_attrs},
-        "trials": len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]),
+        "trials": len(complete),
         "study": {"storage": str(storage.resolve()), "name": study_name},
         "sessions": [str(s) for s in sessions],
         "seconds": round(time.perf_counter() - start, 1),

@@ -131,7 +131,7 @@ class SegmentedVideoWriter:
         # cluster_size_limit 0 starts one at every packet (by default only at a keyframe once the
         # cluster holds 4 KiB, so small frames or H.264's inter frames piled up in memory), and
         # flush_packets sends each written cluster to the file at once.
-        self._container = av.open(str(self._part), mode="w", format="matroska", options={"flush_packets": "1", "cluster_size_limit": "0"})
+        self._container = av.open(str(self._part), mode="w", format="matroska", container_options={"flush_packets": "1", "cluster_size_limit": "0"})
         rate = round(self.fmt.fps) if float(self.fmt.fps).is_integer() else self.fmt.fps
         stream = self._container.add_stream(self.fmt.codec, rate=rate)
         stream.width = self.fmt.width

@@ -135,6 +135,23 @@ def test_the_trials_stop_while_the_best_trials_scorings_still_fit_the_budget():
     assert len(HAND_KEYS) == 5 and trials == 7 and at + 10.0 * len(HAND_KEYS) <= 120.0
 
 
+def test_trials_that_all_fail_stop_at_the_budget_without_a_best():
+    import optuna
+
+    from analysis.onboard.tuning import current_values, stop_in_time
+
+    now = [0.0]
+
+    def objective(trial) -> float:
+        now[0] += 10.0
+        trial.suggest_float("x", 0.0, 1.0)
+        return float("nan")  # optuna marks the trial failed: the study has no best trial
+
+    study = optuna.create_study(direction="maximize", sampler=optuna.samplers.RandomSampler(seed=0))
+    study.optimize(objective, n_trials=50, callbacks=[stop_in_time(0.0, 60.0, current_values(load_procedure()), clock=lambda: now[0])])
+    assert len(study.trials) == 6 and all(t.state == optuna.trial.TrialState.FAIL for t in study.trials)
+
+
 def test_a_hand_setting_whose_scoring_no_longer_fits_keeps_its_tuned_value(monkeypatch):
     import analysis.onboard.tuning as tuning
 

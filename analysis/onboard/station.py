@@ -280,7 +280,8 @@ def report_text(state: dict[str, Any], procedure_path: Path) -> str:
         lines += [
             "",
             f"Each setting the best trial (number {tuned['best_trial']['number']}, objective {_fmt(tuned['best_trial']['objective'])}) changed was put back "
-            "to the procedure's own value where that did not lower the objective: a tuned value stays only where the tuning recordings show it helps.",
+            "to the procedure's own value where that did not lower the objective: a tuned value stays only where the tuning recordings show it helps, "
+            "or where the budget left no time to score it with the procedure's own value.",
             "",
             "- put back: " + (", ".join(back) or "none"),
             "- kept: " + (", ".join(kept) or "none"),

@@ -163,13 +163,16 @@ def stop_in_time(start: float, budget_s: float, own: dict[str, Any], clock: Call
     mean trial of this run, would end more than ``budget_s`` seconds after ``start`` (a ``clock``
     reading, s). The callback is made just before the trials start. (A later best may change more:
     :func:`keep_what_matters` then scores only those that still fit.)"""
+    from optuna.trial import TrialState
+
     first, done = clock(), 0
 
     def callback(study: Any, trial: Any) -> None:
         nonlocal done
         done += 1
         now = clock()
-        reserve = hand_changes(study.best_trial.user_attrs["values"], own)
+        complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        reserve = hand_changes(study.best_trial.user_attrs["values"], own) if complete else 0  # no best yet: every trial so far failed
         if now - start + (now - first) / done * (1 + reserve) > budget_s:
             study.stop()
 

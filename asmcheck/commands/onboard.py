@@ -101,11 +101,14 @@ def tune(
     typer.echo(f"procedure's own: objective {d['objective']:.4f} (timeline accuracy {d['timeline_accuracy']:.4f}, hand coverage {d['hand_coverage']:.4f})")
     b = result["best_trial"]
     back = [k for k, t in result["put_back"].items() if t["put_back"]]
+    untried = [k for k, t in result["put_back"].items() if t["objective_with_own"] is None]
     study_at = f"study {result['study']['name']!r} in {result['study']['storage']}"
     typer.echo(f"best of {result['trials']} trials: number {b['number']}, objective {b['objective']:.4f}; {study_at}")
     typer.echo(
         f"chosen: objective {result['objective']:.4f} (timeline accuracy {result['timeline_accuracy']:.4f}, hand coverage {result['hand_coverage']:.4f}), "
         f"with the procedure's own value put back for {', '.join(back) or 'no setting'} (no loss on the tuning sessions)"
     )
+    if untried:
+        typer.echo(f"kept without a comparison with the procedure's own value (the budget ran out): {', '.join(untried)}")
     for line in overrides(result["values"]):
         typer.echo(f"  --set {line}")

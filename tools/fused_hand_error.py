@@ -2,11 +2,13 @@
 
     .venv/bin/python tools/fused_hand_error.py SESSION ...      (analysed simulated sessions)
     .venv/bin/python tools/fused_hand_error.py --sim 30         (SimulatedNoise on the simulator's motion model)
+    .venv/bin/python tools/fused_hand_error.py --per-action SESSION ...   (one line per action, with its similarity)
 
 For every action of each SESSION (``analysis/actions.json``) with at least 5 frame sets with the hand,
 the fused joints relative to the wrist against the true ones (``ground_truth/kinect.joints3d.npy``),
 millimetres, split into the part constant over the action (its mean) and the rest (per frame); the wrist's
-own error; and the lag-1 correlation of the per-frame part. ``--sim N``: the same for the actions of N
+own error; and the lag-1 correlation of the per-frame part. ``--per-action`` prints each action's errors with the
+similarity the score step gave it (``analysis/scores.json``) instead of the percentiles. ``--sim N``: the same for the actions of N
 simulated sessions (:func:`analysis.similarity.motion_data.simulated_motions`), their noisy joints against
 their clean ones. Prints the 10th / 50th / 90th percentile over the actions of each RMS per axis.
 Reports, sets no target.
@@ -15,6 +17,7 @@ Reports, sets no target.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -51,10 +54,13 @@ def action_errors(fused: np.ndarray, true: np.ndarray) -> dict[str, float]:
 
 
 def session_errors(session: Path) -> list[dict[str, float]]:
+    """Each action's errors (:func:`action_errors`) with ``session``, ``action`` and, where scored, ``similarity``."""
     truth = session / "ground_truth" / "kinect.joints3d.npy"
     if not truth.is_file():
         raise AsmcheckError(truth, "missing: not a simulated session")
     acts = read_actions(session)
+    scores = session / "analysis" / "scores.json"
+    scored = {a["action"]: a["similarity"] for a in json.loads(scores.read_text())["actions"]} if scores.is_file() else {}
     X = read_keypoints3d(session / "analysis" / KEYPOINTS)["X"]
     J = np.load(truth)[: len(X)]
     out = []
@@ -63,7 +69,7 @@ def session_errors(session: Path) -> list[dict[str, float]]:
         x, j = x[: len(j)], j[: len(x)]
         keep = hand_frames(x) & np.isfinite(x[:, 0, 0])
         if keep.sum() >= 5:
-            out.append(action_errors(x[keep], j[keep]))
+            out.append({"session": session.name, "action": act["action"], **action_errors(x[keep], j[keep]), "similarity": scored.get(act["action"])})
     return out
 
 
@@ -81,6 +87,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sessions", nargs="*", type=Path)
     ap.add_argument("--sim", type=int, help="N simulated sessions instead of analysed ones")
+    ap.add_argument("--per-action", action="store_true", help="one line per action of the SESSIONs, with its similarity")
     args = ap.parse_args()
     if bool(args.sessions) == (args.sim is not None):
         ap.error("give analysed SESSIONs or --sim N")
@@ -90,8 +97,15 @@ def main() -> None:
         ap.exit(2, f"error: {exc}\n")
     if not rows:
         ap.exit(2, "error: no action with 5 or more frame sets with the hand\n")
+    keys = [k for k in rows[0] if k not in ("session", "action", "similarity")]
+    if args.per_action:
+        print("session action similarity " + " / ".join(keys) + " (mm; lag-1: a correlation)")
+        for r in rows:
+            sim = "-" if r.get("similarity") is None else f"{r['similarity']:.3f}"
+            print(f"{r.get('session', '-')} {r.get('action', '-')} {sim} " + " ".join(f"{r[k]:.2f}" for k in keys))
+        return
     print(f"{len(rows)} actions; RMS per axis in mm (lag-1: a correlation), 10th / 50th / 90th percentile")
-    for key in rows[0]:
+    for key in keys:
         p = np.percentile([r[key] for r in rows], [10, 50, 90])
         print(f"  {key:20s} {p[0]:6.2f} {p[1]:6.2f} {p[2]:6.2f}")
 

@@ -152,6 +152,16 @@ def test_trials_that_all_fail_stop_at_the_budget_without_a_best():
     assert len(study.trials) == 6 and all(t.state == optuna.trial.TrialState.FAIL for t in study.trials)
 
 
+def test_a_tuning_whose_trials_all_fail_is_one_clear_error(monkeypatch, tmp_path: Path):
+    import analysis.onboard.tuning as tuning
+
+    monkeypatch.setattr(tuning, "caches_for", lambda *args, **kwargs: [])
+    nan = float("nan")  # no labelled frame set and no recorded action in the tuning sessions
+    monkeypatch.setattr(tuning, "score", lambda *args, **kwargs: (tuning.Score(nan, nan), None))
+    with pytest.raises(AsmcheckError, match="none of the 2 trials gave an objective on s0"):
+        tuning.tune([Path("s0")], load_procedure(), None, tmp_path / "models", tmp_path / "tuning.sqlite3", trials=2, budget_s=None, say=lambda _: None)
+
+
 def test_a_hand_setting_whose_scoring_no_longer_fits_keeps_its_tuned_value(monkeypatch):
     import analysis.onboard.tuning as tuning
 

@@ -243,9 +243,16 @@ def tune(
         timeout = None if budget_s is None else max(1.0, budget_s - (time.perf_counter() - start))
         callbacks = [] if budget_s is None else [stop_in_time(start, budget_s, own)]
         study.optimize(objective, n_trials=left, timeout=timeout, catch=(), callbacks=callbacks)
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if not complete:
+        names = ", ".join(str(s) for s in sessions)
+        raise AsmcheckError(
+            None,
+            f"tune: none of the {len(study.trials)} trials gave an objective on {names}: the stage timeline accuracy needs labelled frames "
+            "(stage_labels.csv, or a guided recording's confirmations) and the hand coverage needs the guidance's recorded actions",
+        )
     best = study.best_trial
     first = next(t for t in study.trials if t.number == 0)
-    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     scoring_s = float(np.median([(t.datetime_complete - t.datetime_start).total_seconds() for t in complete]))  # a scoring: about a trial
     values, kept, tried = keep_what_matters(
         caches, procedure, procedure_path, best.user_attrs["values"], Score(best.user_attrs["timeline_accuracy"], best.user_attrs["hand_coverage"]),

@@ -35,6 +35,7 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode="markdown",  # a docstring's paragraphs flow to the terminal's width; `code` in backticks
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 

@@ -37,8 +37,8 @@ def calibrate_run(
     folder: Annotated[
         Path,
         typer.Argument(
-            help="DIR with one subfolder of images per camera (its name is the camera name), synchronised videos DIR/<camera>.mp4, "
-            "or images DIR/<camera><number>.jpg; equal names, or equal numbers after a camera prefix, are one synchronised capture.",
+            help="DIR with one subfolder of images per camera (its name is the camera name), synchronised videos `DIR/<camera>.mp4`, "
+            "or images `DIR/<camera><number>.jpg`; equal names, or equal numbers after a camera prefix, are one synchronised capture.",
             show_default=False,
         ),
     ],
@@ -62,7 +62,7 @@ def calibrate_run(
     ] = None,
     out: Annotated[
         Path | None,
-        typer.Option(help="Rig JSON to write (default: <DIR name>.json, or <DIR name>_intrinsics.json, in the working directory).", show_default=False),
+        typer.Option(help="Rig JSON to write (default: `<DIR name>.json`, or `<DIR name>_intrinsics.json`, in the working directory).", show_default=False),
     ] = None,
     intrinsics_only: Annotated[
         bool, typer.Option(help="Calibrate each camera's intrinsics only (writes an intrinsics file, not a rig), e.g. before the cameras are mounted.")
@@ -86,7 +86,7 @@ def calibrate_run(
     """Calibrate intrinsics and extrinsics from a chessboard or ChArUco board; print and write a quality report.
 
     Blurred boards and images with a high reprojection error are dropped first; the report beside the rig
-    (<rig>.calibration_report.json) gives each camera's RMS in pixels and the warnings.
+    (`<rig>.calibration_report.json`) gives each camera's RMS in pixels and the warnings.
     """
     import json
     from dataclasses import replace

@@ -33,7 +33,7 @@ def demo(
     against each other), and six test sessions (one correct, one each with skip-stage, swap-order,
     rework, wrong-motion and incomplete) are analysed with `asmcheck analyze`'s steps. The models are the shipped ones
     (tools/make_demo_models.sh made them from other simulated sessions). Each test session's Rerun recording is
-    OUT/<session>/analysis/review.rrd (`asmcheck review OUT/<session>`). Exit code 0 when it ran to the end.
+    `OUT/<session>/analysis/review.rrd` (`asmcheck review OUT/<session>`). Exit code 0 when it ran to the end.
     """
     from asmcheck.demo import SIMILARITY_MODEL, STAGE_MODELS, DemoConfig, run_demo
 

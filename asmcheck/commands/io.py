@@ -97,7 +97,7 @@ def _check_sources(kinect, video, images, calibration, depth, depth_images, fps)
 
 def export_keypoints(
     session: SessionArg,
-    csv: Annotated[Path, typer.Option("--csv", help="CSV file to write: one row per frame set, <joint>_x_m ... columns (smoothed 3D keypoints).")],
+    csv: Annotated[Path, typer.Option("--csv", help="CSV file to write: one row per frame set, `<joint>_x_m` ... columns (smoothed 3D keypoints).")],
     force: ForceOpt = False,
 ) -> None:
     """Export an analysed session's 3D hand keypoints, e.g. for a spreadsheet or another tool."""

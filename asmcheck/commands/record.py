@@ -45,7 +45,7 @@ def record(
     calibration: Annotated[
         bool,
         typer.Option(
-            "--calibration", help="Calibration capture: also save a still chessboard set to SESSION/captures/<camera>/ (what `asmcheck calibrate` reads)."
+            "--calibration", help="Calibration capture: also save a still chessboard set to `SESSION/captures/<camera>/` (what `asmcheck calibrate` reads)."
         ),
     ] = False,
     pattern: Annotated[str, typer.Option(help="With --calibration: inner corners of the board, COLSxROWS.")] = "9x6",

@@ -92,7 +92,7 @@ def render_suite(
 ) -> None:
     """Render a verdict suite: PER_MODE sessions of every deviation mode, drawn from --seed, in parallel processes.
 
-    Each session is OUT/<mode>-<NNN>; OUT/suite.json holds the plan (seed, operator, the action its deviation hits).
+    Each session is `OUT/<mode>-<NNN>`; OUT/suite.json holds the plan (seed, operator, the action its deviation hits).
     Run it again to resume. Then `asmcheck analyze OUT --jobs N` and `asmcheck eval verdicts --sessions OUT`.
     The defaults (half scale, 10 frames per second) are the demo's.
     """
@@ -126,7 +126,7 @@ def render_calibration(
 ) -> None:
     """Render chessboard captures for `asmcheck calibrate`, with the rig they were rendered with as the truth.
 
-    Writes OUT/<camera>/intr_*.png (per camera), OUT/<camera>/sync_NNN.png (synchronised) and OUT/true_rig.json.
+    Writes `OUT/<camera>/intr_*.png` (per camera), `OUT/<camera>/sync_NNN.png` (synchronised) and OUT/true_rig.json.
     """
     from recorder.rig import load_rig
     from recorder.sim.calibration import parse_pattern, simulate_calibration

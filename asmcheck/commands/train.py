@@ -84,7 +84,7 @@ def train_stages(
     ] = None,
     procedure: ProcedureOpt = None,
 ) -> None:
-    """Train the stage models (offline, from ultralytics' packaged yaml); writes OUT/model_<id>.pt and OUT/manifest.json.
+    """Train the stage models (offline, from ultralytics' packaged yaml); writes `OUT/model_<id>.pt` and `OUT/manifest.json`.
 
     Labels come from each session's stage_labels.csv (start_s,end_s,stage; seconds from the first frame) where an engineer wrote
     one, else from the stage_labels.derived.csv a guided recording derived from the operator's confirmations, else from the

@@ -17,7 +17,6 @@ Reports, sets no target.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,8 @@ from analysis.hands.keypoints3d import OUTPUT as KEYPOINTS
 from analysis.hands.keypoints3d import read_keypoints3d
 from analysis.similarity.motion_data import hand_frames
 from analysis.verdict.actions import read_actions
+from analysis.verdict.score import OUTPUT as SCORES
+from analysis.verdict.score import read_scores
 from recorder.errors import AsmcheckError
 
 TIPS, KNUCKLES = [4, 8, 12, 16, 20], [5, 9, 13, 17]
@@ -53,14 +54,14 @@ def action_errors(fused: np.ndarray, true: np.ndarray) -> dict[str, float]:
     }
 
 
-def session_errors(session: Path) -> list[dict[str, float]]:
+def session_errors(session: Path) -> list[dict]:
     """Each action's errors (:func:`action_errors`) with ``session``, ``action`` and, where scored, ``similarity``."""
     truth = session / "ground_truth" / "kinect.joints3d.npy"
     if not truth.is_file():
         raise AsmcheckError(truth, "missing: not a simulated session")
     acts = read_actions(session)
-    scores = session / "analysis" / "scores.json"
-    scored = {a["action"]: a["similarity"] for a in json.loads(scores.read_text())["actions"]} if scores.is_file() else {}
+    has_scores = (session / "analysis" / SCORES).is_file()
+    scored = {a["action"]: a["similarity"] for a in read_scores(session)["actions"]} if has_scores else {}
     X = read_keypoints3d(session / "analysis" / KEYPOINTS)["X"]
     J = np.load(truth)[: len(X)]
     out = []

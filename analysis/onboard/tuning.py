@@ -157,22 +157,26 @@ def hand_changes(values: dict[str, Any], own: dict[str, Any]) -> int:
     return sum(values[k] != own[k] for k in HAND_KEYS)
 
 
+def completed(study: Any) -> list[Any]:
+    """The study's trials that completed (a failed one, e.g. of a NaN objective, has no value)."""
+    from optuna.trial import TrialState
+
+    return study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+
+
 def stop_in_time(start: float, budget_s: float, own: dict[str, Any], clock: Callable[[], float] = time.perf_counter) -> Callable[[Any, Any], None]:
     """An optuna callback that stops the study after a trial when one more trial and a scoring of each
     hand setting the best trial so far changed from ``own`` (:func:`hand_changes`), each as long as the
     mean trial of this run, would end more than ``budget_s`` seconds after ``start`` (a ``clock``
     reading, s). The callback is made just before the trials start. (A later best may change more:
     :func:`keep_what_matters` then scores only those that still fit.)"""
-    from optuna.trial import TrialState
-
     first, done = clock(), 0
 
     def callback(study: Any, trial: Any) -> None:
         nonlocal done
         done += 1
         now = clock()
-        complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-        reserve = hand_changes(study.best_trial.user_attrs["values"], own) if complete else 0  # no best yet: every trial so far failed
+        reserve = hand_changes(study.best_trial.user_attrs["values"], own) if completed(study) else 0  # no best yet: every trial so far failed
         if now - start + (now - first) / done * (1 + reserve) > budget_s:
             study.stop()
 
@@ -222,9 +226,7 @@ def tune(
     say(f"tune: stage predictions of {len(sessions)} sessions ...")
     caches = caches_for(sessions, procedure, procedure_path, models, workers)
     study = open_study(storage, study_name, seed)
-    import optuna
-
-    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    done = completed(study)
     if not study.trials:
         study.enqueue_trial(current_values(procedure))
 
@@ -243,7 +245,7 @@ def tune(
         timeout = None if budget_s is None else max(1.0, budget_s - (time.perf_counter() - start))
         callbacks = [] if budget_s is None else [stop_in_time(start, budget_s, own)]
         study.optimize(objective, n_trials=left, timeout=timeout, catch=(), callbacks=callbacks)
-    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    complete = completed(study)
     if not complete:
         names = ", ".join(str(s) for s in sessions)
         raise AsmcheckError(

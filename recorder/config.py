@@ -113,6 +113,15 @@ class StageSettings:
         "(default 1, by measurement: one misread frame set no longer restarts the run; thesis: 0, a run of consecutive frame sets)",
         min=0,
     )
+    end_share: float = _setting(
+        0.8,
+        "offline, a stable run still open when the recording ends (stopped within n_stable frame sets of a stage change) confirms its stage "
+        "there once it has shown it in this share of n_stable frame sets, the last one included (default 0.8, by measurement); 1: a full run "
+        "only, as live",
+        min=0.0,
+        max=1.0,
+        min_exclusive=True,
+    )
     consensus: Literal["all", "majority", "mean"] = _setting(
         "mean",
         "how the views' stages make one: mean (default, by measurement), the stage read from the views' mean probabilities, so one confident "

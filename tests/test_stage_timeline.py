@@ -61,6 +61,25 @@ def test_a_tolerated_frame_set_neither_breaks_nor_counts() -> None:
     assert [(t["set_index"], t["confirmed_index"]) for t in tl.transitions] == [(5, 16)]
 
 
+def test_a_run_open_when_the_recording_ends_is_confirmed_there_once_long_enough() -> None:
+    from analysis.stages.timeline import run_state_machine
+
+    ends = np.ma.array([1] * 5 + [2] * 12 + [3] * 8)  # the recording stops 8 frame sets into stage 3
+    tl = run_state_machine(sequence_lookup(ends), len(ends), 10, "single", tolerance=1, end_run=8)
+    assert [(t["from"], t["to"], t["set_index"], t["confirmed_index"], t.get("at_end", False)) for t in tl.transitions] == [
+        (1, 2, 5, 14, False),
+        (2, 3, 17, 24, True),
+    ]
+    assert tl.active[16] == 2 and tl.active[17:].tolist() == [3] * 8  # dated from the run's start, as a full run
+    for end_run in (9, None):  # too short, or no end rule (live): the open run is lost
+        tl = run_state_machine(sequence_lookup(ends), len(ends), 10, "single", tolerance=1, end_run=end_run)
+        assert [t["to"] for t in tl.transitions] == [2] and tl.active[-1] == 2
+    missed = np.ma.array([1] * 5 + [3] * 9 + [0], mask=[False] * 14 + [True])  # the last frame set does not show it
+    assert run_state_machine(sequence_lookup(missed), len(missed), 10, "single", tolerance=1, end_run=8).transitions == []
+    group = np.ma.array([1] * 5 + [3] * 9)  # group mode: 3 is no neighbour of 1, at the end as during the recording
+    assert run_state_machine(sequence_lookup(group), len(group), 10, "group", end_run=8).transitions == []
+
+
 def test_onsets_are_dated_at_the_change_point_of_the_votes() -> None:
     from analysis.stages.timeline import consensus, redate_onsets, run_state_machine
 

@@ -13,6 +13,7 @@ nearest one that ran. :func:`infer` puts it together with :mod:`analysis.stages.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 
 import numpy as np
@@ -246,14 +247,16 @@ def infer(
     models: StageModels, inputs: np.ndarray, have: np.ndarray, chosen: np.ndarray, T: int, settings, cells: LazyCells | None = None
 ) -> tuple[StageTimeline, LazyCells]:
     """The stage timeline: the active cell's model or its neighbours' vote (group) or the single
-    model, consensus, stability filter, and (``settings.onset`` ``soft``) :func:`redate_onsets`.
+    model, consensus, stability filter (a run open at the recording's end: ``settings.end_share``), and
+    (``settings.onset`` ``soft``) :func:`redate_onsets`.
     ``cells``: predictions made already (:meth:`LazyCells.decimated`, for tuning), else made here."""
     if cells is None:
         cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.combine, tta=settings.tta)
+    end_run = math.ceil(settings.end_share * settings.n_stable - 1e-9)
     if models.mode == "single":
-        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single", settings.tolerance)
+        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single", settings.tolerance, end_run)
     else:
-        timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group", settings.tolerance)
+        timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group", settings.tolerance, end_run)
     if settings.onset == "soft":
         timeline = redate_onsets(timeline, cells.evidence)
     return timeline, cells

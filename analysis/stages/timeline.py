@@ -4,9 +4,10 @@ The *consensus* of a frame set is the stage all views agree on (or a majority of
 :func:`consensus`). The active stage moves to a new stage after ``n_stable`` frame sets of that
 consensus (:class:`StageFilter`; in ``group`` mode only to a neighbouring stage: forward, or
 backward for rework), a run surviving up to ``tolerance`` frame sets in a row that do not show its
-stage (:func:`run_state_machine`). Offline, each confirmed transition is dated at the change point
-of the views' evidence for the new stage (:func:`redate_onsets`), or at the first frame set of its
-stable run.
+stage (:func:`run_state_machine`); offline, a run still open when the recording ends is confirmed
+there once it has shown its stage in ``end_run`` frame sets (:meth:`StageFilter.close`). Offline,
+each confirmed transition is dated at the change point of the views' evidence for the new stage
+(:func:`redate_onsets`), or at the first frame set of its stable run.
 """
 
 from __future__ import annotations
@@ -84,12 +85,25 @@ class StageFilter:
             return None
         if self._run < self.n_stable:
             return None
-        out = (self.state, c, self._span)
-        self.state, self._run_stage, self._run, self._span, self._miss = c, None, 0, 0, 0
+        return self._confirm()
+
+    def close(self, end_run: int) -> tuple[int, int, int] | None:
+        """The recording has ended: confirm the open run, as :meth:`step` would, if it showed its stage
+        in at least ``end_run`` frame sets (``<= n_stable``), the last frame set included; else ``None``.
+        A recording stopped within ``n_stable`` frame sets of a stage change no longer loses it."""
+        if self._run_stage is None or self._miss or self._run < end_run:
+            return None
+        return self._confirm()
+
+    def _confirm(self) -> tuple[int, int, int]:
+        out = (self.state, self._run_stage, self._span)
+        self.state, self._run_stage, self._run, self._span, self._miss = self._run_stage, None, 0, 0, 0
         return out
 
 
-def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_stable: int, mode: str, tolerance: int = 0) -> StageTimeline:
+def run_state_machine(
+    consensus_at: Callable[[int, int], int | None], T: int, n_stable: int, mode: str, tolerance: int = 0, end_run: int | None = None
+) -> StageTimeline:
     """Apply the stability filter and the sliding rule (:class:`StageFilter`) over ``T`` frame sets.
 
     ``consensus_at(k, t)`` is the consensus of the model for active stage ``k`` at frame set ``t``
@@ -97,26 +111,34 @@ def run_state_machine(consensus_at: Callable[[int, int], int | None], T: int, n_
     order, so a caller can compute it lazily: only the active cell's model runs. A transition is
     *confirmed* at the ``n_stable``-th frame set of the run that shows its stage (``confirmed_index``:
     what a live view can know) and dated from the run's first frame set (``set_index``: the active
-    timeline changes there). ``tolerance``: see :class:`StageFilter`.
+    timeline changes there). ``tolerance``: see :class:`StageFilter`. ``end_run``: a run still open
+    after the last frame set is confirmed there (``"at_end": True``) if it showed its stage in that many
+    frame sets (:meth:`StageFilter.close`); ``None``: only full runs count, as live.
     """
     active = np.empty(T, np.int64)
     used = np.empty(T, np.int64)
     cons = np.ma.masked_all(T, dtype=np.int64)
     filt = StageFilter(n_stable, mode, tolerance)
     transitions = []
+
+    def confirmed(step: tuple[int, int, int], t: int, **extra) -> None:
+        before, after, span = step
+        onset = t - span + 1
+        kind = "forward" if after > before else "backward (rework)"
+        transitions.append({"set_index": onset, "confirmed_index": t, "from": before, "to": after, "kind": kind, **extra})
+        active[onset : t + 1] = after  # offline, the new stage is dated from the first frame set of its stable run
+
     for t in range(T):  # a state machine: each frame set depends on the state the last one left
         used[t] = filt.state
         c = consensus_at(filt.state, t)
         if c is not None:
             cons[t] = c
+        active[t] = filt.state
         step = filt.step(c)
         if step is not None:
-            before, after, span = step
-            onset = t - span + 1
-            kind = "forward" if after > before else "backward (rework)"
-            transitions.append({"set_index": onset, "confirmed_index": t, "from": before, "to": after, "kind": kind})
-            active[onset:t] = after  # offline, the new stage is dated from the first frame set of its stable run
-        active[t] = filt.state
+            confirmed(step, t)
+    if T and end_run is not None and (step := filt.close(end_run)) is not None:
+        confirmed(step, T - 1, at_end=True)
     return StageTimeline(active, used, cons, transitions)
 
 

@@ -131,3 +131,13 @@ def test_stage_jump_is_a_skip() -> None:
     steps = [*forward([40, 80]), {"set_index": 120, "confirmed_index": 129, "from": 3, "to": 5, "kind": "forward"}]
     report = decide(PROC, steps, {"actions": [], "missing": []}, {"actions": []}, TIME_S)
     assert _reasons(report) == ["stage jumped 3 -> 5 at 12.0 s: stage 4 skipped", "the assembly ended at stage 5 of 6: stage 6 never reached"]
+
+
+def test_a_jump_confirmed_at_the_recordings_end_says_so() -> None:
+    from analysis.verdict.verdict import stage_failures
+
+    steps = transitions([(40, 1, 2), (80, 2, 3), (120, 3, 4), (200, 4, 6)])
+    steps[-1]["at_end"] = True  # the recording stopped before a full run (analysis.stages.timeline.StageFilter.close)
+    failures = stage_failures(PROC, steps, TIME_S)
+    assert [f["reason"] for f in failures] == ["stage jumped 4 -> 6 at 20.0 s: stage 5 skipped (confirmed at the recording's end)"]
+    assert failures[0]["evidence"]["timeline"][-2:] == [{"time_s": 12.0, "from": 3, "to": 4}, {"time_s": 20.0, "from": 4, "to": 6, "at_end": True}]

@@ -42,8 +42,12 @@ def _at(time_s: np.ndarray, index: int) -> float:
 
 
 def stage_timeline(transitions: list[dict], i: int, time_s: np.ndarray, around: int = 2) -> list[dict]:
-    """The stage changes around transition ``i`` (``around`` on either side): ``[{"time_s", "from", "to"}]``."""
-    return [{"time_s": round(_at(time_s, tr["set_index"]), 3), "from": tr["from"], "to": tr["to"]} for tr in transitions[max(0, i - around) : i + around + 1]]
+    """The stage changes around transition ``i`` (``around`` on either side): ``[{"time_s", "from", "to"}]``, and
+    ``"at_end": True`` for one confirmed at the recording's end (:meth:`analysis.stages.timeline.StageFilter.close`)."""
+    return [
+        {"time_s": round(_at(time_s, tr["set_index"]), 3), "from": tr["from"], "to": tr["to"], **({"at_end": True} if tr.get("at_end") else {})}
+        for tr in transitions[max(0, i - around) : i + around + 1]
+    ]
 
 
 def stage_failures(procedure: Procedure, transitions: list[dict], time_s: np.ndarray) -> list[dict]:
@@ -57,12 +61,13 @@ def stage_failures(procedure: Procedure, transitions: list[dict], time_s: np.nda
         at_set = min(int(tr["set_index"]), len(time_s) - 1)
         t = _at(time_s, at_set)
         evidence = {"from": tr["from"], "to": tr["to"], "set_index": tr["set_index"], "timeline": stage_timeline(transitions, i, time_s)}
+        at_end = " (confirmed at the recording's end)" if tr.get("at_end") else ""
         if tr["to"] < tr["from"]:
-            reason = f"stage went back {tr['from']} -> {tr['to']} at {t:.1f} s (rework)"
+            reason = f"stage went back {tr['from']} -> {tr['to']} at {t:.1f} s (rework){at_end}"
             out.append({"kind": "stage", "category": "rework", "stage": tr["from"], "set_index": at_set, "time_s": t, "reason": reason, "evidence": evidence})
         elif tr["to"] > tr["from"] + 1:
             skipped = ", ".join(str(s) for s in range(tr["from"] + 1, tr["to"]))
-            reason = f"stage jumped {tr['from']} -> {tr['to']} at {t:.1f} s: stage {skipped} skipped"
+            reason = f"stage jumped {tr['from']} -> {tr['to']} at {t:.1f} s: stage {skipped} skipped{at_end}"
             row = {"kind": "stage", "category": "missing", "stage": tr["from"] + 1, "set_index": at_set, "time_s": t}
             out.append({**row, "reason": reason, "evidence": evidence})
     final = transitions[-1]["to"] if transitions else 1

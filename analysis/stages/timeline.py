@@ -4,9 +4,9 @@ The *consensus* of a frame set is the stage all views agree on (or a majority of
 :func:`consensus`). The active stage moves to a new stage after ``n_stable`` frame sets of that
 consensus (:class:`StageFilter`; in ``group`` mode only to a neighbouring stage: forward, or
 backward for rework), a run surviving up to ``tolerance`` frame sets in a row that do not show its
-stage (:func:`run_state_machine`); offline, a run still open when the recording ends is confirmed
-there once it has shown its stage in ``end_run`` frame sets (:meth:`StageFilter.close`). Offline,
-each confirmed transition is dated at the change point of the views' evidence for the new stage
+stage (:func:`run_state_machine`). Offline, a run still open when the recording ends is confirmed
+there once it has shown its stage in ``end_run`` frame sets (:meth:`StageFilter.close`), and each
+confirmed transition is dated at the change point of the views' evidence for the new stage
 (:func:`redate_onsets`), or at the first frame set of its stable run.
 """
 

@@ -3,8 +3,8 @@
 
     .venv/bin/python tools/recording_end.py SESSION_DIR ...      (folders of analysed simulated sessions)
 
-Every analysed session (``analysis/stages.parquet``, models in single mode, so the consensus read at a
-frame set does not depend on the active stage) is cut after each of its frame sets in turn; the
+Every analysed session (``analysis/stages.parquet``) whose models are in single mode (the consensus read
+at a frame set does not depend on the active stage; group-mode sessions are counted and left out) is cut after each of its frame sets in turn; the
 stability filter runs over the cut consensus with the session's ``n_stable`` and ``tolerance`` and,
 for each share, the run still open at the cut is confirmed there when it is long enough
 (:meth:`analysis.stages.timeline.StageFilter.close`). Over the frame sets whose workpiece shows a
@@ -16,7 +16,9 @@ broke before ``n_stable``, by the frame sets that showed their stage. Reports, s
 from __future__ import annotations
 
 import argparse
+import copy
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +28,7 @@ from analysis.pipeline.sync import OUTPUT as SYNC
 from analysis.pipeline.sync import read_frame_sets
 from analysis.stages.step import OUTPUT as STAGES
 from analysis.stages.step import TRANSITIONS, read_stages
-from analysis.stages.timeline import StageFilter
+from analysis.stages.timeline import StageFilter, end_run
 from recorder.config import load_procedure
 from recorder.sim.truth import load_truth, shows_a_stage
 
@@ -42,9 +44,10 @@ def final_stages(cons: list[int | None], n_stable: int, tolerance: int, end_runs
         filt.step(c)
         if before is not None and filt._run_stage != before and filt.state != before:
             broken.append(run)
-        for i, m in enumerate(end_runs):  # what close() would give, without closing the filter that goes on
-            open_run = filt._run_stage is not None and not filt._miss and filt._run >= m
-            out[i, t] = filt._run_stage if open_run else filt.state
+        for i, m in enumerate(end_runs):  # the recording cut here: close a copy, the filter goes on
+            at_end = copy.copy(filt)
+            at_end.close(m)
+            out[i, t] = at_end.state
     return out, broken
 
 
@@ -54,9 +57,9 @@ def main() -> None:
     args = ap.parse_args()
     right, better, worse, total, broken = np.zeros(len(SHARES)), np.zeros(len(SHARES), int), np.zeros(len(SHARES), int), 0, []
     sessions = [p.parent.parent for d in args.dirs for p in sorted(d.glob("*/analysis/" + STAGES))]
+    group = [s for s in sessions if read_output_json(s, TRANSITIONS, "analyse the session first")["mode"] != "single"]
+    sessions = [s for s in sessions if s not in group]
     for session in sessions:
-        if read_output_json(session, TRANSITIONS, "")["mode"] != "single":
-            continue
         settings = load_procedure(session / "analysis" / "procedure.toml").settings.stages
         st = read_stages(session / "analysis" / STAGES)
         cons = [None if c is None or (isinstance(c, float) and math.isnan(c)) else int(c) for c in st["consensus"].tolist()]
@@ -64,7 +67,7 @@ def main() -> None:
         truth = load_truth(session)["arrays"][sets.reference]
         index = np.ma.getdata(sets.frame_index[sets.reference])
         true_stage, staged = truth["stage"][index].astype(np.int64), shows_a_stage(truth["parts"][index])
-        end_runs = [math.ceil(s * settings.n_stable - 1e-9) for s in SHARES]
+        end_runs = [end_run(s, settings.n_stable) for s in SHARES]
         final, b = final_stages(cons, settings.n_stable, settings.tolerance, end_runs)
         broken += b
         ok = (final == true_stage)[:, staged]
@@ -72,7 +75,9 @@ def main() -> None:
         better += (ok & ~ok[-1]).sum(axis=1)
         worse += (~ok & ok[-1]).sum(axis=1)
         total += int(staged.sum())
-    print(f"{len(sessions)} sessions, {total} cuts at frame sets that show a stage")
+    if not total:
+        sys.exit(f"{', '.join(map(str, args.dirs))}: no analysed simulated session with single-mode stage models ({len(group)} in group mode)")
+    print(f"{len(sessions)} sessions, {total} cuts at frame sets that show a stage" + (f"; {len(group)} in group mode left out" if group else ""))
     for i, s in enumerate(SHARES):
         print(f"  end_share {s:.1f}: final stage right {right[i] / total:.4f}; against 1.0 right at {better[i]} more cuts, wrong at {worse[i]}")
     counts = np.bincount(np.asarray(broken, np.int64))

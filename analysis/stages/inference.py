@@ -13,14 +13,13 @@ nearest one that ran. :func:`infer` puts it together with :mod:`analysis.stages.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 
 import numpy as np
 
 from analysis.pipeline.frames import colour_frames
 from analysis.stages.models import StageModels
-from analysis.stages.timeline import StageTimeline, consensus, nearest_sample, redate_onsets, run_state_machine
+from analysis.stages.timeline import StageTimeline, consensus, end_run, nearest_sample, redate_onsets, run_state_machine
 from recorder.arrays import check_shape
 from recorder.video import DamagedSegment
 
@@ -252,11 +251,11 @@ def infer(
     ``cells``: predictions made already (:meth:`LazyCells.decimated`, for tuning), else made here."""
     if cells is None:
         cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.combine, tta=settings.tta)
-    end_run = math.ceil(settings.end_share * settings.n_stable - 1e-9)
+    at_end = end_run(settings.end_share, settings.n_stable)
     if models.mode == "single":
-        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single", settings.tolerance, end_run)
+        timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single", settings.tolerance, at_end)
     else:
-        timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group", settings.tolerance, end_run)
+        timeline = run_state_machine(cells.consensus_at, T, settings.n_stable, "group", settings.tolerance, at_end)
     if settings.onset == "soft":
         timeline = redate_onsets(timeline, cells.evidence)
     return timeline, cells

@@ -52,7 +52,8 @@ def run(ctx: StepContext, prepare=prepare_views) -> list[str]:
     ctx.output(TRANSITIONS).write_text(json.dumps({"mode": models.mode, "transitions": timeline.transitions}, indent=2) + "\n", encoding="utf-8")
     ctx.progress(1, 1)
     lines = [f"{models.mode} models from {s.models}: consensus ({s.consensus}) at {100 * (~np.ma.getmaskarray(cons)).mean():.1f}% of frame sets"]
-    said = [f"{t['from']}->{t['to']} at set {t['set_index']}" + (" (confirmed at the recording end)" if t.get("at_end") else "") for t in timeline.transitions]
+    at_end = " (confirmed at the recording's end)"
+    said = [f"{t['from']}->{t['to']} at set {t['set_index']}" + (at_end if t.get("at_end") else "") for t in timeline.transitions]
     lines.append("  transitions: " + (", ".join(said) or "none"))
     return lines
 

@@ -5,13 +5,14 @@ The *consensus* of a frame set is the stage all views agree on (or a majority of
 consensus (:class:`StageFilter`; in ``group`` mode only to a neighbouring stage: forward, or
 backward for rework), a run surviving up to ``tolerance`` frame sets in a row that do not show its
 stage (:func:`run_state_machine`). Offline, a run still open when the recording ends is confirmed
-there once it has shown its stage in ``end_run`` frame sets (:meth:`StageFilter.close`), and each
+there once it has shown its stage in :func:`end_run` frame sets (:meth:`StageFilter.close`), and each
 confirmed transition is dated at the change point of the views' evidence for the new stage
 (:func:`redate_onsets`), or at the first frame set of its stable run.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -101,6 +102,14 @@ class StageFilter:
         return out
 
 
+def end_run(share: float, n_stable: int) -> int:
+    """The frame sets a run still open when the recording ends must have shown its stage to be
+    confirmed there: ``ceil(share * n_stable)`` (``share`` in (0, 1]; 1: ``n_stable``, a full run only)."""
+    if not 0 < share <= 1:
+        raise ValueError(f"share: expected a number in (0, 1], got {share}")
+    return max(1, math.ceil(share * n_stable - 1e-9))  # 0.7 * 10 is 7.000000000000001 in floating point
+
+
 def run_state_machine(
     consensus_at: Callable[[int, int], int | None], T: int, n_stable: int, mode: str, tolerance: int = 0, end_run: int | None = None
 ) -> StageTimeline:
@@ -115,6 +124,8 @@ def run_state_machine(
     after the last frame set is confirmed there (``"at_end": True``) if it showed its stage in that many
     frame sets (:meth:`StageFilter.close`); ``None``: only full runs count, as live.
     """
+    if end_run is not None and not 1 <= end_run <= n_stable:
+        raise ValueError(f"end_run: expected 1 to n_stable ({n_stable}) frame sets, got {end_run}")
     active = np.empty(T, np.int64)
     used = np.empty(T, np.int64)
     cons = np.ma.masked_all(T, dtype=np.int64)

@@ -83,16 +83,16 @@ def test_a_run_open_when_the_recording_ends_is_confirmed_there_once_long_enough(
 
 
 def test_the_end_run_from_its_share_and_a_transition_confirmed_at_the_end_dated_by_the_votes() -> None:
-    from analysis.stages.timeline import consensus, end_run, redate_onsets, run_state_machine
+    from analysis.stages.timeline import consensus, min_end_run, redate_onsets, run_state_machine
 
-    assert [end_run(share, 10) for share in (0.05, 0.7, 0.8, 1.0)] == [1, 7, 8, 10]  # 1.0: a full run, never confirmed at the end
+    assert [min_end_run(share, 10) for share in (0.05, 0.7, 0.8, 1.0)] == [1, 7, 8, 10]  # 1.0: a full run, never confirmed at the end
     with pytest.raises(ValueError, match=r"share: expected a number in \(0, 1\], got 0"):
-        end_run(0, 10)
+        min_end_run(0, 10)
     votes = np.ones((3, 40), np.int64)
     votes[:, 31:] = 2  # the recording ends 9 frame sets into stage 2; at 33-34 two views flicker back to 1
     votes[1:, 33:35] = 1
     per_view = np.ma.array(votes)
-    tl = run_state_machine(sequence_lookup(consensus(per_view, "majority")), 40, 10, "single", end_run=end_run(0.5, 10))
+    tl = run_state_machine(sequence_lookup(consensus(per_view, "majority")), 40, 10, "single", end_run=min_end_run(0.5, 10))
     fit = redate_onsets(tl, vote_evidence(per_view))  # the run after the flicker, confirmed at the end, dated at the change
     assert [(t["set_index"], t["run_index"], t["confirmed_index"], t["at_end"]) for t in fit.transitions] == [(31, 35, 39, True)]
     assert fit.active[:31].tolist() == [1] * 31 and fit.active[31:].tolist() == [2] * 9

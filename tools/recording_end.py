@@ -28,7 +28,7 @@ from analysis.pipeline.sync import OUTPUT as SYNC
 from analysis.pipeline.sync import read_frame_sets
 from analysis.stages.step import OUTPUT as STAGES
 from analysis.stages.step import TRANSITIONS, read_stages
-from analysis.stages.timeline import StageFilter, end_run
+from analysis.stages.timeline import StageFilter, min_end_run
 from recorder.config import load_procedure
 from recorder.sim.truth import load_truth, shows_a_stage
 
@@ -67,7 +67,7 @@ def main() -> None:
         truth = load_truth(session)["arrays"][sets.reference]
         index = np.ma.getdata(sets.frame_index[sets.reference])
         true_stage, staged = truth["stage"][index].astype(np.int64), shows_a_stage(truth["parts"][index])
-        end_runs = [end_run(s, settings.n_stable) for s in SHARES]
+        end_runs = [min_end_run(s, settings.n_stable) for s in SHARES]
         final, b = final_stages(cons, settings.n_stable, settings.tolerance, end_runs)
         broken += b
         ok = (final == true_stage)[:, staged]

@@ -19,7 +19,7 @@ import numpy as np
 
 from analysis.pipeline.frames import colour_frames
 from analysis.stages.models import StageModels
-from analysis.stages.timeline import StageTimeline, consensus, end_run, nearest_sample, redate_onsets, run_state_machine
+from analysis.stages.timeline import StageTimeline, consensus, min_end_run, nearest_sample, redate_onsets, run_state_machine
 from recorder.arrays import check_shape
 from recorder.video import DamagedSegment
 
@@ -251,7 +251,7 @@ def infer(
     ``cells``: predictions made already (:meth:`LazyCells.decimated`, for tuning), else made here."""
     if cells is None:
         cells = LazyCells(models, inputs, have, chosen, T, settings.consensus, settings.combine, tta=settings.tta)
-    at_end = end_run(settings.end_share, settings.n_stable)
+    at_end = min_end_run(settings.end_share, settings.n_stable)
     if models.mode == "single":
         timeline = run_state_machine(lambda k, t: cells.consensus_at(0, t), T, settings.n_stable, "single", settings.tolerance, at_end)
     else:

@@ -5,7 +5,7 @@ The *consensus* of a frame set is the stage all views agree on (or a majority of
 consensus (:class:`StageFilter`; in ``group`` mode only to a neighbouring stage: forward, or
 backward for rework), a run surviving up to ``tolerance`` frame sets in a row that do not show its
 stage (:func:`run_state_machine`). Offline, a run still open when the recording ends is confirmed
-there once it has shown its stage in :func:`end_run` frame sets (:meth:`StageFilter.close`), and each
+there once it has shown its stage in :func:`min_end_run` frame sets (:meth:`StageFilter.close`), and each
 confirmed transition is dated at the change point of the views' evidence for the new stage
 (:func:`redate_onsets`), or at the first frame set of its stable run.
 """
@@ -102,7 +102,7 @@ class StageFilter:
         return out
 
 
-def end_run(share: float, n_stable: int) -> int:
+def min_end_run(share: float, n_stable: int) -> int:
     """The frame sets a run still open when the recording ends must have shown its stage to be
     confirmed there: ``ceil(share * n_stable)`` (``share`` in (0, 1]; 1: ``n_stable``, a full run only)."""
     if not 0 < share <= 1:

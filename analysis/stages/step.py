@@ -22,6 +22,7 @@ from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
 from analysis.pipeline.sync import read_frame_sets
 from analysis.stages.inference import infer, prepare_views
 from analysis.stages.models import StageModels
+from analysis.stages.timeline import AT_END
 from recorder.errors import SessionError
 
 OUTPUT = "stages.parquet"
@@ -52,8 +53,7 @@ def run(ctx: StepContext, prepare=prepare_views) -> list[str]:
     ctx.output(TRANSITIONS).write_text(json.dumps({"mode": models.mode, "transitions": timeline.transitions}, indent=2) + "\n", encoding="utf-8")
     ctx.progress(1, 1)
     lines = [f"{models.mode} models from {s.models}: consensus ({s.consensus}) at {100 * (~np.ma.getmaskarray(cons)).mean():.1f}% of frame sets"]
-    at_end = " (confirmed at the recording's end)"
-    said = [f"{t['from']}->{t['to']} at set {t['set_index']}" + (at_end if t.get("at_end") else "") for t in timeline.transitions]
+    said = [f"{t['from']}->{t['to']} at set {t['set_index']}" + (AT_END if t.get("at_end") else "") for t in timeline.transitions]
     lines.append("  transitions: " + (", ".join(said) or "none"))
     return lines
 

@@ -102,6 +102,10 @@ class StageFilter:
         return out
 
 
+#: what a transition confirmed at the recording's end (``"at_end": True``) is said with, in the terminal and the verdict's reasons
+AT_END = " (confirmed at the recording's end)"
+
+
 def min_end_run(share: float, n_stable: int) -> int:
     """The frame sets a run still open when the recording ends must have shown its stage to be
     confirmed there: ``ceil(share * n_stable)`` (``share`` in (0, 1]; 1: ``n_stable``, a full run only)."""

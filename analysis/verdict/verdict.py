@@ -26,6 +26,7 @@ from analysis.pipeline.context import StepContext, read_damage, read_output_json
 from analysis.pipeline.sync import OUTPUT as SYNC_OUTPUT
 from analysis.pipeline.sync import read_frame_sets
 from analysis.stages.step import read_transitions
+from analysis.stages.timeline import AT_END
 from analysis.verdict import actions as actions_step
 from analysis.verdict import score as score_step
 from recorder.config import Procedure
@@ -61,7 +62,7 @@ def stage_failures(procedure: Procedure, transitions: list[dict], time_s: np.nda
         at_set = min(int(tr["set_index"]), len(time_s) - 1)
         t = _at(time_s, at_set)
         evidence = {"from": tr["from"], "to": tr["to"], "set_index": tr["set_index"], "timeline": stage_timeline(transitions, i, time_s)}
-        at_end = " (confirmed at the recording's end)" if tr.get("at_end") else ""
+        at_end = AT_END if tr.get("at_end") else ""
         if tr["to"] < tr["from"]:
             reason = f"stage went back {tr['from']} -> {tr['to']} at {t:.1f} s (rework){at_end}"
             out.append({"kind": "stage", "category": "rework", "stage": tr["from"], "set_index": at_set, "time_s": t, "reason": reason, "evidence": evidence})
